@@ -1,0 +1,25 @@
+# The two quick-start commands: `make demo` (main job on the synthetic world) and `make test`.
+# Each creates .venv with the CPU torch wheel and builds the native ops on first use.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.uno-installed
+
+$(STAMP): pyproject.toml CMakeLists.txt $(wildcard csrc/*) $(wildcard uno_ext/*.py)
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q "torch==2.13.0" pybind11 scikit-build-core cmake ninja pytest
+	$(PY) -m pip install -q --no-build-isolation -e ".[test]"
+	touch $(STAMP)
+
+.PHONY: install test demo bench
+install: $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q tests
+
+demo: $(STAMP)
+	$(VENV)/bin/uno demo --out runs/demo
+
+bench: $(STAMP)
+	for f in bench/bench_*.py; do $(PY) $$f; done

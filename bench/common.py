@@ -1,0 +1,88 @@
+"""Timing and table printing shared by the bench_<op>.py scripts.
+
+Every benchmark checks its op against the reference before timing, warms up, synchronizes and
+reports the median of several runs.
+"""
+
+import argparse
+import statistics
+import time
+from typing import Callable, List, Optional
+
+import torch
+
+
+def parse_args(description: str) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (CPU)")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--scale", type=float, default=1.0, help="multiply the paper-scale sizes")
+    p.add_argument("--markdown", action="store_true", help="print the table as Markdown")
+    args = p.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    return args
+
+
+def sync(device) -> None:
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize()
+
+
+def timeit(fn: Callable[[], object], device, repeats: int = 5, warmup: int = 1) -> float:
+    """Median wall time of ``fn()`` in seconds (CUDA-synchronized)."""
+    for _ in range(warmup):
+        fn()
+    sync(device)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        sync(device)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def copy_bandwidth(device, nbytes: int = 1 << 30) -> float:
+    """Measured device-to-device copy bandwidth in bytes/s (read + write counted)."""
+    src = torch.empty(nbytes // 4, dtype=torch.float32, device=device)
+    dst = torch.empty_like(src)
+    t = timeit(lambda: dst.copy_(src), device, repeats=10, warmup=2)
+    return 2 * nbytes / t
+
+
+class Table:
+    """Rows of (op, size, ours, reference, ratio[, GB/s, % of copy bandwidth])."""
+
+    def __init__(self, peak_bytes_per_s: Optional[float] = None):
+        self.peak = peak_bytes_per_s
+        self.rows: List[list] = []
+
+    def add(self, op: str, size: str, ours_s: float, ref_s: Optional[float],
+            bytes_moved: Optional[float] = None, note: str = "") -> None:
+        ratio = f"{ref_s / ours_s:.1f}x" if ref_s else "-"
+        gbs = f"{bytes_moved / ours_s / 1e9:.0f}" if bytes_moved else "-"
+        frac = f"{100 * bytes_moved / ours_s / self.peak:.0f}%" if bytes_moved and self.peak else "-"
+        ref = f"{ref_s * 1e3:.3f}" if ref_s else "-"
+        self.rows.append([op, size, f"{ours_s * 1e3:.3f}", ref, ratio, gbs, frac, note])
+
+    def print(self, markdown: bool = False) -> None:
+        head = ["op", "size", "ours ms", "reference ms", "ratio", "GB/s", "% copy bw", "note"]
+        rows = [head] + self.rows
+        if markdown:
+            print("| " + " | ".join(head) + " |")
+            print("|" + "---|" * len(head))
+            for r in self.rows:
+                print("| " + " | ".join(r) + " |")
+            return
+        widths = [max(len(str(r[i])) for r in rows) for i in range(len(head))]
+        for r in rows:
+            print("  ".join(str(c).ljust(w) for c, w in zip(r, widths)))
+
+
+def describe(device) -> str:
+    d = torch.device(device)
+    if d.type == "cuda":
+        return torch.cuda.get_device_name(d)
+    return f"CPU, {torch.get_num_threads()} threads"

@@ -1,0 +1,90 @@
+// Shared by every op: the host/device qualifier and argument checks whose errors name the argument.
+//
+// Every check raises c10::Error (a Python RuntimeError) of the form
+//   "<op>: argument '<name>' <what is wrong>, got <what was given>"
+// so a user can tell which input to fix without reading the kernel.
+#pragma once
+
+#include <ATen/ATen.h>
+#include <c10/util/Exception.h>
+
+#include <cmath>
+#include <cstdint>
+#include <initializer_list>
+#include <vector>
+
+#if defined(__CUDACC__)
+#define UNO_HD __host__ __device__ __forceinline__
+#else
+#define UNO_HD inline
+#endif
+
+namespace uno {
+
+#define UNO_CHECK_ARG(cond, op, name, ...) \
+  TORCH_CHECK((cond), op, ": argument '", name, "' ", __VA_ARGS__)
+
+inline void check_dim(const at::Tensor& t, const char* op, const char* name, int64_t dim) {
+  UNO_CHECK_ARG(t.dim() == dim, op, name, "must have ", dim, " dimensions, got shape ", t.sizes());
+}
+
+inline void check_size(const at::Tensor& t, const char* op, const char* name, int64_t dim,
+                       int64_t size) {
+  UNO_CHECK_ARG(t.size(dim) == size, op, name, "must have size ", size, " in dimension ", dim,
+                ", got shape ", t.sizes());
+}
+
+inline void check_dtype(const at::Tensor& t, const char* op, const char* name,
+                        std::initializer_list<at::ScalarType> allowed) {
+  bool ok = false;
+  for (auto s : allowed) ok = ok || t.scalar_type() == s;
+  UNO_CHECK_ARG(ok, op, name, "has an unsupported dtype, got ", t.scalar_type());
+}
+
+inline void check_same_dtype(const at::Tensor& t, const at::Tensor& ref, const char* op,
+                             const char* name, const char* ref_name) {
+  UNO_CHECK_ARG(t.scalar_type() == ref.scalar_type(), op, name, "must have the dtype of '",
+                ref_name, "' (", ref.scalar_type(), "), got ", t.scalar_type());
+}
+
+inline void check_same_device(const at::Tensor& t, const at::Tensor& ref, const char* op,
+                              const char* name, const char* ref_name) {
+  UNO_CHECK_ARG(t.device() == ref.device(), op, name, "must be on the device of '", ref_name,
+                "' (", ref.device(), "), got ", t.device());
+}
+
+inline void check_contiguous(const at::Tensor& t, const char* op, const char* name) {
+  UNO_CHECK_ARG(t.is_contiguous(), op, name, "must be contiguous, got strides ", t.strides(),
+                " for shape ", t.sizes());
+}
+
+inline void check_device(const at::Tensor& t, const char* op, const char* name,
+                         c10::DeviceType type) {
+  UNO_CHECK_ARG(t.device().type() == type, op, name, "must be on ", type, ", got ", t.device());
+}
+
+inline void check_finite_list(c10::ArrayRef<double> v, const char* op, const char* name,
+                              int64_t size) {
+  UNO_CHECK_ARG(static_cast<int64_t>(v.size()) == size, op, name, "must have ", size,
+                " entries, got ", v.size());
+  for (double x : v) UNO_CHECK_ARG(std::isfinite(x), op, name, "must be finite, got ", v);
+}
+
+inline void check_positive_list(c10::ArrayRef<double> v, const char* op, const char* name,
+                                int64_t size) {
+  check_finite_list(v, op, name, size);
+  for (double x : v) UNO_CHECK_ARG(x > 0, op, name, "must be positive, got ", v);
+}
+
+inline void check_positive_list(c10::ArrayRef<int64_t> v, const char* op, const char* name,
+                                int64_t size) {
+  UNO_CHECK_ARG(static_cast<int64_t>(v.size()) == size, op, name, "must have ", size,
+                " entries, got ", v.size());
+  for (int64_t x : v) UNO_CHECK_ARG(x > 0, op, name, "must be positive, got ", v);
+}
+
+inline void check_finite_scalar(double x, const char* op, const char* name) {
+  UNO_CHECK_ARG(std::isfinite(x), op, name, "must be finite, got ", x);
+}
+
+}  // namespace uno

@@ -1,0 +1,2 @@
+"""Readable, vectorized pure-PyTorch references of every uno op (what tests and benchmarks compare
+against)."""
