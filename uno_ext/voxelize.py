@@ -1,0 +1,114 @@
+"""``voxelize_scatter``: sum per-point features into a dense BEV (2D) or 3D grid.
+
+Registers the op's fake kernels and autograd; the CPU and CUDA kernels live in
+``csrc/voxelize_scatter*.{cpp,cu}``.
+"""
+
+import math
+from typing import Optional, Sequence, Tuple
+
+import torch
+
+from . import _checks
+
+OP = "voxelize_scatter"
+BACKWARD_OP = "voxelize_scatter_backward"
+
+
+def _check_args(coords, feats, batch, lower, voxel_size, shape, batch_size, out_dtype) -> None:
+    """The checks that need no tensor values (shared by the wrapper and the fake kernel)."""
+    if len(shape) not in (2, 3):
+        _checks.fail(OP, "shape", f"must have 2 or 3 entries, got {list(shape)}")
+    dims = len(shape)
+    _checks.int_list(OP, "shape", shape, dims)
+    _checks.float_list(OP, "lower", lower, dims)
+    _checks.float_list(OP, "voxel_size", voxel_size, dims, positive=True)
+    if batch_size <= 0:
+        _checks.fail(OP, "batch_size", f"must be positive, got {batch_size}")
+    _checks.tensor(OP, "coords", coords, dim=2, dtypes=_checks.FLOATS, sizes=(None, dims))
+    n = coords.shape[0]
+    _checks.tensor(OP, "feats", feats, dim=2, dtypes=_checks.FLOATS_AND_HALF, sizes=(n,))
+    if feats.shape[1] == 0:
+        _checks.fail(OP, "feats", f"must have at least one channel, got shape {tuple(feats.shape)}")
+    _checks.tensor(OP, "batch", batch, dim=1, dtypes=(torch.int64,), sizes=(n,))
+    for name, t in (("feats", feats), ("batch", batch)):
+        _checks.same_device(OP, name, t, "coords", coords)
+    for name, t in (("coords", coords), ("feats", feats), ("batch", batch)):
+        _checks.contiguous(OP, name, t)
+    if batch_size * feats.shape[1] * math.prod(shape) >= 2 ** 62:
+        _checks.fail(OP, "shape", f"gives a grid too large to index, got {list(shape)} with "
+                     f"batch_size {batch_size} and {feats.shape[1]} channels")
+    if out_dtype is not None and out_dtype not in _checks.FLOATS_AND_HALF:
+        _checks.fail(OP, "out_dtype", f"must be float32, float64, bfloat16 or float16, got {out_dtype}")
+
+
+def voxelize_scatter(coords: torch.Tensor, feats: torch.Tensor, batch: torch.Tensor,
+                     lower: Sequence[float], voxel_size: Sequence[float], shape: Sequence[int],
+                     batch_size: int, out_dtype: Optional[torch.dtype] = None
+                     ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Sums point features into the cells of a dense grid.
+
+    Args:
+        coords: [N, D] float32|float64 positions in metres, (x, y[, z]) order; D = 2 or 3.
+        feats: [N, C] float32|float64|bfloat16|float16 features (gradient flows to them).
+        batch: [N] int64 batch item of each point, in [0, batch_size).
+        lower: D floats, the grid's lower corner in metres, (x, y[, z]).
+        voxel_size: D positive floats, cell edges in metres, (x, y[, z]).
+        shape: D positive ints, cells per axis (nx, ny[, nz]).
+        batch_size: B.
+        out_dtype: dtype of the grid (default ``feats.dtype``); sums accumulate in float32
+            (float64 for float64 feats) whatever it is.
+
+    Returns:
+        grid [B, (nz,) ny, nx, C] out_dtype, count [B, (nz,) ny, nx] int32 points per cell, and
+        cell [N] int64, each point's flat index into the grid without C (-1 when dropped).
+        A point's cell is ``floor((coord - lower) / voxel_size)`` in float64; points outside the
+        half-open grid or with non-finite coordinates are dropped.
+    """
+    _check_args(coords, feats, batch, lower, voxel_size, shape, batch_size, out_dtype)
+    # Value checks need the data (a device sync on CUDA); a compiled graph skips them and the
+    # kernels drop out-of-range batch entries instead of writing out of bounds.
+    if not torch.compiler.is_compiling() and batch.numel() > 0:
+        lo, hi = int(batch.min()), int(batch.max())
+        if lo < 0 or hi >= batch_size:
+            _checks.fail(OP, "batch", f"must lie in [0, {batch_size}), got values in [{lo}, {hi}]")
+    return torch.ops.uno.voxelize_scatter(coords, feats, batch, [float(x) for x in lower],
+                                          [float(x) for x in voxel_size], [int(s) for s in shape],
+                                          int(batch_size), out_dtype)
+
+
+@torch.library.register_fake("uno::voxelize_scatter")
+def _voxelize_scatter_fake(coords, feats, batch, lower, voxel_size, shape, batch_size,
+                           out_dtype=None):
+    _check_args(coords, feats, batch, lower, voxel_size, shape, batch_size, out_dtype)
+    sizes = [batch_size] + list(reversed(shape))
+    grid = feats.new_empty(sizes + [feats.shape[1]],
+                           dtype=feats.dtype if out_dtype is None else out_dtype)
+    count = feats.new_empty(sizes, dtype=torch.int32)
+    cell = feats.new_empty([coords.shape[0]], dtype=torch.int64)
+    return grid, count, cell
+
+
+@torch.library.register_fake("uno::voxelize_scatter_backward")
+def _voxelize_scatter_backward_fake(grad_grid, cell, feats_dtype):
+    _checks.tensor(BACKWARD_OP, "cell", cell, dim=1, dtypes=(torch.int64,))
+    _checks.tensor(BACKWARD_OP, "grad_grid", grad_grid, dtypes=_checks.FLOATS_AND_HALF)
+    return grad_grid.new_empty([cell.shape[0], grad_grid.shape[-1]], dtype=feats_dtype)
+
+
+def _setup_context(ctx, inputs, output):
+    ctx.feats_dtype = inputs[1].dtype
+    ctx.save_for_backward(output[2])
+
+
+def _backward(ctx, grad_grid, grad_count, grad_cell):
+    (cell,) = ctx.saved_tensors
+    grad_feats = None
+    if ctx.needs_input_grad[1]:
+        grad_feats = torch.ops.uno.voxelize_scatter_backward(grad_grid.contiguous(), cell,
+                                                             ctx.feats_dtype)
+    # Cells are piecewise constant in coords: no gradient to them (or to anything but feats).
+    return None, grad_feats, None, None, None, None, None, None
+
+
+torch.library.register_autograd("uno::voxelize_scatter", _backward, setup_context=_setup_context)
