@@ -90,10 +90,14 @@ void voxelize_scatter_backward_check(const at::Tensor& grad_grid, const at::Tens
   check_feature_dtype(feats_dtype, kBackwardOp, "feats_dtype");
 }
 
-std::vector<int64_t> voxel_grid_sizes(const VoxelGrid& g) {
+std::tuple<at::Tensor, at::Tensor, at::Tensor> voxelize_scatter_outputs(
+    const VoxelGrid& g, const at::Tensor& feats, at::ScalarType out_dtype) {
   std::vector<int64_t> sizes{g.batch_size};
   for (int d = g.dims - 1; d >= 0; --d) sizes.push_back(g.shape[d]);
-  return sizes;
+  at::Tensor count = at::empty(sizes, feats.options().dtype(at::kInt));
+  sizes.push_back(feats.size(1));
+  return {at::empty(sizes, feats.options().dtype(out_dtype)), count,
+          at::empty({feats.size(0)}, feats.options().dtype(at::kLong))};
 }
 
 namespace {
@@ -173,17 +177,15 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> voxelize_scatter_cpu(
                                              batch_size, out_type, c10::DeviceType::CPU);
   const int64_t n = coords.size(0);
   const int64_t channels = feats.size(1);
-  std::vector<int64_t> sizes = voxel_grid_sizes(g);
-  at::Tensor count = at::empty(sizes, coords.options().dtype(at::kInt));
-  sizes.push_back(channels);
-  at::Tensor grid = at::empty(sizes, coords.options().dtype(out_type));
-  at::Tensor cell = at::empty({n}, coords.options().dtype(at::kLong));
+  at::Tensor grid, count, cell;
+  std::tie(grid, count, cell) = voxelize_scatter_outputs(g, feats, out_type);
 
   AT_DISPATCH_FLOATING_TYPES(coords.scalar_type(), "voxelize_scatter_cells", [&] {
     compute_cells(coords.data_ptr<scalar_t>(), batch.data_ptr<int64_t>(), n, g,
                   cell.data_ptr<int64_t>());
   });
-  auto [order, seg_end] =
+  at::Tensor order, seg_end;
+  std::tie(order, seg_end) =
       sort_points_by_cell(cell.data_ptr<int64_t>(), n, g.num_cells, count.data_ptr<int32_t>());
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, feats.scalar_type(),
                                   "voxelize_scatter_feats", [&] {

@@ -81,7 +81,9 @@ VoxelGrid voxelize_scatter_check(const at::Tensor& coords, const at::Tensor& fea
 void voxelize_scatter_backward_check(const at::Tensor& grad_grid, const at::Tensor& cell,
                                      at::ScalarType feats_dtype, c10::DeviceType device_type);
 
-// The grid's sizes [B, (nz,) ny, nx] (without C) for a spec.
-std::vector<int64_t> voxel_grid_sizes(const VoxelGrid& g);
+// Uninitialized outputs (grid [B, (nz,) ny, nx, C] out_dtype, count int32, cell [N] int64) on
+// feats' device.
+std::tuple<at::Tensor, at::Tensor, at::Tensor> voxelize_scatter_outputs(
+    const VoxelGrid& g, const at::Tensor& feats, at::ScalarType out_dtype);
 
 }  // namespace uno

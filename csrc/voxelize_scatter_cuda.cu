@@ -27,6 +27,7 @@ namespace uno {
 namespace {
 
 constexpr int kThreads = 256;
+constexpr int kBatch = 8;  // rows in flight per thread in the per-cell sum
 
 // VEC consecutive channels, loaded and stored as one aligned vector access.
 template <typename T, int VEC>
@@ -125,7 +126,22 @@ __global__ void sum_cells_kernel(const in_t* __restrict__ feats, int64_t channel
       acc_t acc[VEC];
 #pragma unroll
       for (int j = 0; j < VEC; ++j) acc[j] = acc_t(0);
-      for (int32_t p = 0; p < k; ++p) {
+      // Cells near the sensor hold hundreds of points: issue kBatch rows' loads before adding
+      // them (still in point order) so a long cell is not a chain of dependent memory latencies.
+      int32_t p = 0;
+      for (; p + kBatch <= k; p += kBatch) {
+        Vec<in_t, VEC> f[kBatch];
+#pragma unroll
+        for (int b = 0; b < kBatch; ++b) {
+          f[b] = load_vec<in_t, VEC>(feats + order[start + p + b] * channels + c);
+        }
+#pragma unroll
+        for (int b = 0; b < kBatch; ++b) {
+#pragma unroll
+          for (int j = 0; j < VEC; ++j) acc[j] += static_cast<acc_t>(f[b].v[j]);
+        }
+      }
+      for (; p < k; ++p) {
         const Vec<in_t, VEC> f = load_vec<in_t, VEC>(feats + order[start + p] * channels + c);
 #pragma unroll
         for (int j = 0; j < VEC; ++j) acc[j] += static_cast<acc_t>(f.v[j]);
@@ -244,11 +260,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> voxelize_scatter_cuda(
   const int64_t n = coords.size(0);
   const int64_t channels = feats.size(1);
   const at::TensorOptions opts = coords.options();
-  std::vector<int64_t> sizes = voxel_grid_sizes(g);
-  at::Tensor count = at::empty(sizes, opts.dtype(at::kInt));
-  sizes.push_back(channels);
-  at::Tensor grid = at::empty(sizes, opts.dtype(out_type));
-  at::Tensor cell = at::empty({n}, opts.dtype(at::kLong));
+  at::Tensor grid, count, cell;
+  std::tie(grid, count, cell) = voxelize_scatter_outputs(g, feats, out_type);
 
   const at::ScalarType acc_dtype = feats.scalar_type() == at::kDouble ? at::kDouble : at::kFloat;
   const bool atomic_path = out_type == acc_dtype;

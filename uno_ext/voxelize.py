@@ -69,7 +69,7 @@ def voxelize_scatter(coords: torch.Tensor, feats: torch.Tensor, batch: torch.Ten
     # Value checks need the data (a device sync on CUDA); a compiled graph skips them and the
     # kernels drop out-of-range batch entries instead of writing out of bounds.
     if not torch.compiler.is_compiling() and batch.numel() > 0:
-        lo, hi = int(batch.min()), int(batch.max())
+        lo, hi = torch.stack(torch.aminmax(batch)).tolist()  # one device sync
         if lo < 0 or hi >= batch_size:
             _checks.fail(OP, "batch", f"must lie in [0, {batch_size}), got values in [{lo}, {hi}]")
     return torch.ops.uno.voxelize_scatter(coords, feats, batch, [float(x) for x in lower],
