@@ -1,2 +1,4 @@
 """Readable, vectorized pure-PyTorch references of every uno op (what tests and benchmarks compare
 against)."""
+
+from .sampler import sample_ray_queries  # noqa: F401

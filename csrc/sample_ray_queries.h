@@ -1,0 +1,239 @@
+// sample_ray_queries: UnO's occupancy pseudo-labels (paper §3.1) drawn from LiDAR rays.
+//
+// Args:
+//   origins  [R, 3] float32|float64  sensor position at each ray's emission time (m, ego frame)
+//   points   [R, 3] same dtype       the ray's return (m)
+//   times    [R]    same dtype       emission time (s, relative to the reference time t')
+//   pos_mask [R]    bool             rays eligible for positives (future rays)
+//   neg_mask [R]    bool             rays eligible for negatives (current and future rays)
+//   n_pos, n_neg >= 0                number of positive / negative queries (N = n_pos + n_neg)
+//   delta > 0 (m)                    length of the occupied buffer behind each return
+//   seed                             key of the counter-based RNG (csrc/philox.h)
+//   mode  "balanced" | "unbalanced"
+// Returns:
+//   queries   [N, 4] dtype of points  (x, y, z, t): a point on a segment, t = the ray's time
+//   labels    [N]    bool             true = occupied (the point lies on an R+ segment)
+//   ray_index [N]    int64            the ray each query was drawn from
+//
+// Segments of ray r with origin s and return p: R- = open segment (s, p) of length |p - s|;
+// R+ = [p, p + delta * unit(p - s)] of length delta. A ray whose length is zero or not finite, or
+// whose time is not finite, is eligible for neither set.
+//   balanced:   rows [0, n_pos) uniform on the union of R+ (ray uniform among positive-eligible
+//               rays, offset u * delta behind p); rows [n_pos, N) uniform on the union of R- (ray
+//               picked with probability proportional to its length, point s + u (p - s)).
+//   unbalanced: all N rows uniform on the union of R- (negative-eligible rays) and R+
+//               (positive-eligible rays), labelled by the segment they fall in.
+// An empty set with a count > 0 to draw from it is an error naming the mask.
+//
+// Algorithm (same on CPU and CUDA): rays are split into chunks of kChunk; pass 1 sums each
+// chunk's weights in float64 and counts its weighted rays, pass 2 scans the chunk sums, pass 3
+// writes a compacted table per weight set: the rays of positive weight and the inclusive prefix
+// sums of their weights. Sample i draws from Philox(counter = (i within its stream, stream id),
+// key = seed) and finds its ray by an upper-bound binary search of u * total in the table. Every
+// sum has a fixed order, so the output depends only on the inputs and the seed, not on threads.
+#pragma once
+
+#include <ATen/ATen.h>
+
+#include <cstdint>
+#include <tuple>
+
+#include "common.h"
+#include "philox.h"
+
+namespace uno {
+namespace sampler {
+
+// Rays per chunk of the deterministic prefix sum.
+constexpr int64_t kChunk = 2048;
+
+// Philox sub-streams: each kind of row draws from its own stream, indexed by its row within it.
+constexpr uint32_t kStreamPositive = 0;
+constexpr uint32_t kStreamNegative = 1;
+constexpr uint32_t kStreamUnion = 2;
+
+template <typename scalar_t>
+struct RayInputs {
+  const scalar_t* origins;  // [R, 3]
+  const scalar_t* points;   // [R, 3]
+  const scalar_t* times;    // [R]
+  const bool* pos_mask;     // [R]
+  const bool* neg_mask;     // [R]
+  int64_t num_rays;
+};
+
+// A compacted weight table: the rays of positive weight in ray order, with the inclusive prefix
+// sums of their weights (float64), or cum == nullptr when every weight is 1.
+struct Table {
+  const int64_t* ray;
+  const double* cum;
+  int64_t size;
+};
+
+struct Plan {
+  Table table[2];  // balanced: 0 = positives (weight 1), 1 = negatives (length); unbalanced: 0
+  int64_t n_pos;
+  double delta;
+  uint32_t key[2];
+  bool balanced;
+};
+
+// Lengths (m) of the segments a ray contributes; zero for a set it is not eligible for.
+struct Segments {
+  double neg;     // |p - s| when negative-eligible
+  double pos;     // delta when positive-eligible
+  double length;  // |p - s| when eligible for either set
+};
+
+UNO_HD bool is_finite(double x) {
+#if defined(__CUDA_ARCH__)
+  return isfinite(x);
+#else
+  return std::isfinite(x);
+#endif
+}
+
+// |d|^2 rounded the same on host and device (no fused multiply-add), so that CPU and CUDA weigh
+// every ray identically and differ only in the order of the prefix sums.
+UNO_HD double squared_norm(double dx, double dy, double dz) {
+#if defined(__CUDA_ARCH__)
+  return __dadd_rn(__dadd_rn(__dmul_rn(dx, dx), __dmul_rn(dy, dy)), __dmul_rn(dz, dz));
+#else
+  return dx * dx + dy * dy + dz * dz;
+#endif
+}
+
+template <typename scalar_t>
+UNO_HD Segments ray_segments(const RayInputs<scalar_t>& in, int64_t r, double delta) {
+  Segments seg{0.0, 0.0, 0.0};
+  const bool pos = in.pos_mask[r], neg = in.neg_mask[r];
+  if (!pos && !neg) return seg;  // never read the geometry of rays no mask selects
+  const scalar_t* s = in.origins + 3 * r;
+  const scalar_t* p = in.points + 3 * r;
+  const double length = sqrt(squared_norm(static_cast<double>(p[0]) - s[0],
+                                          static_cast<double>(p[1]) - s[1],
+                                          static_cast<double>(p[2]) - s[2]));
+  // A non-finite coordinate makes the length NaN or inf.
+  if (!(length > 0.0) || !is_finite(length) || !is_finite(static_cast<double>(in.times[r]))) {
+    return seg;
+  }
+  seg.length = length;
+  seg.neg = neg ? length : 0.0;
+  seg.pos = pos ? delta : 0.0;
+  return seg;
+}
+
+UNO_HD int num_tables(bool balanced) { return balanced ? 2 : 1; }
+
+// Whether a table's weights are all 1 (its prefix sums are then not stored).
+UNO_HD bool unit_weights(bool balanced, int table) { return balanced && table == 0; }
+
+// The weight of a ray in a table (zero = not in it).
+UNO_HD double table_weight(const Segments& seg, bool balanced, int table) {
+  if (!balanced) return seg.neg + seg.pos;
+  if (table == 0) return seg.pos > 0.0 ? 1.0 : 0.0;  // uniform among positive-eligible rays
+  return seg.neg;
+}
+
+// The branch-free upper-bound search (first k with cum[k] > target) in two steps, so that the CPU
+// can run a batch of searches in lockstep: their loads overlap, where one search is a chain of
+// dependent loads. All searches of a table take the same steps, which depend only on its size.
+UNO_HD int64_t search_step(const double* cum, int64_t base, int64_t half, double target) {
+  return cum[base + half] <= target ? base + half : base;
+}
+
+UNO_HD int64_t search_last(const double* cum, int64_t base, double target) {
+  return base + (cum[base] <= target ? 1 : 0);
+}
+
+// First k in [0, n) with cum[k] > target, or n when there is none (n >= 1).
+UNO_HD int64_t upper_bound(const double* cum, int64_t n, double target) {
+  int64_t base = 0;
+  for (; n > 1; n -= n / 2) base = search_step(cum, base, n / 2, target);
+  return search_last(cum, base, target);
+}
+
+// The slot of a table whose weight interval holds u * total, u in [0, 1); target = u * total.
+UNO_HD double table_target(const Table& t, double u) { return u * t.cum[t.size - 1]; }
+
+UNO_HD int64_t clamp_slot(const Table& t, int64_t k) {
+  return k < t.size ? k : t.size - 1;  // u * total can round up to total
+}
+
+// A table of unit weights is indexed directly: the slot the search would find, without it.
+UNO_HD int64_t table_slot(const Table& t, double u) {
+  return clamp_slot(t, t.cum == nullptr ? static_cast<int64_t>(u * t.size)
+                                        : upper_bound(t.cum, t.size, table_target(t, u)));
+}
+
+// The random numbers of output row i.
+struct Draw {
+  double u_ray;    // [0, 1): picks the ray
+  double u_label;  // [0, 1): picks R- or R+ within the ray (unbalanced)
+  double u_along;  // (0, 1): position along the segment
+  bool positive_row;  // a row of the balanced positives
+};
+
+// The table row i draws its ray from.
+UNO_HD int row_table(const Plan& plan, int64_t i) {
+  return plan.balanced && i >= plan.n_pos ? 1 : 0;
+}
+
+UNO_HD Draw draw(const Plan& plan, int64_t i) {
+  Draw d;
+  uint32_t stream = kStreamUnion;
+  int64_t j = i;
+  d.positive_row = plan.balanced && i < plan.n_pos;
+  if (plan.balanced) {
+    stream = d.positive_row ? kStreamPositive : kStreamNegative;
+    j = d.positive_row ? i : i - plan.n_pos;
+  }
+  const Philox4x32 x = philox4x32_10(static_cast<uint32_t>(j), static_cast<uint32_t>(j >> 32),
+                                     stream, 0u, plan.key[0], plan.key[1]);
+  d.u_ray = uniform53(x.v[0], x.v[1]);
+  d.u_label = uniform32(x.v[2]);
+  d.u_along = uniform32_open(x.v[3]);
+  return d;
+}
+
+struct Sample {
+  double xyz[3];
+  bool positive;
+};
+
+// The query on ray r for draw d (r has positive weight in d's table).
+template <typename scalar_t>
+UNO_HD Sample place(const RayInputs<scalar_t>& in, const Plan& plan, const Draw& d, int64_t r) {
+  const Segments seg = ray_segments(in, r, plan.delta);
+  Sample out;
+  out.positive = plan.balanced ? d.positive_row
+                               : d.u_label * (seg.neg + seg.pos) >= seg.neg;
+  const scalar_t* s = in.origins + 3 * r;
+  const scalar_t* p = in.points + 3 * r;
+  // Positives step u * delta past p along the ray; negatives sit at s + u (p - s), u in (0, 1).
+  const double past = d.u_along * plan.delta / seg.length;
+  for (int c = 0; c < 3; ++c) {
+    const double dc = static_cast<double>(p[c]) - s[c];
+    out.xyz[c] = out.positive ? p[c] + past * dc : s[c] + d.u_along * dc;
+  }
+  return out;
+}
+
+// Argument checks shared by the CPU and CUDA kernels; errors name the argument. Returns whether
+// the mode is balanced.
+bool check_args(const at::Tensor& origins, const at::Tensor& points, const at::Tensor& times,
+                const at::Tensor& pos_mask, const at::Tensor& neg_mask, int64_t n_pos,
+                int64_t n_neg, double delta, c10::string_view mode, c10::DeviceType device);
+
+// Raises, naming the mask, when a table that rows must be drawn from is empty. table_sizes holds
+// num_tables(balanced) entries.
+void check_tables_nonempty(const int64_t* table_sizes, bool balanced, int64_t n_pos,
+                           int64_t n_neg);
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> sample_ray_queries_cpu(
+    const at::Tensor& origins, const at::Tensor& points, const at::Tensor& times,
+    const at::Tensor& pos_mask, const at::Tensor& neg_mask, int64_t n_pos, int64_t n_neg,
+    double delta, int64_t seed, c10::string_view mode);
+
+}  // namespace sampler
+}  // namespace uno
