@@ -87,11 +87,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> sample_cpu(
     const at::Tensor& origins, const at::Tensor& points, const at::Tensor& times,
     const at::Tensor& pos_mask, const at::Tensor& neg_mask, int64_t n_pos, int64_t n_neg,
     double delta, int64_t seed, bool balanced) {
-  const RayInputs<scalar_t> in{origins.data_ptr<scalar_t>(), points.data_ptr<scalar_t>(),
-                               times.data_ptr<scalar_t>(),   pos_mask.data_ptr<bool>(),
-                               neg_mask.data_ptr<bool>(),    origins.size(0)};
+  const auto in = ray_inputs<scalar_t>(origins, points, times, pos_mask, neg_mask);
   const int tables = num_tables(balanced);
-  const int64_t num_chunks = (in.num_rays + kChunk - 1) / kChunk;
+  const int64_t num_chunks = chunks(in.num_rays);
 
   // Pass 1: per table and chunk, the number of weighted rays and their weight sum.
   std::vector<int64_t> count(tables * (num_chunks + 1), 0);
@@ -128,22 +126,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> sample_cpu(
     }
     sizes[t] = c[num_chunks];
   }
-  check_tables_nonempty(sizes, balanced, n_pos, n_neg);
 
   // Pass 3: the compacted tables.
-  const auto long_opts = origins.options().dtype(at::kLong);
-  std::vector<at::Tensor> tensors;  // keeps the tables alive while rows are drawn
-  int64_t* table_ray[2] = {nullptr, nullptr};
-  double* table_cum[2] = {nullptr, nullptr};
-  Plan plan{};
-  for (int t = 0; t < tables; ++t) {
-    tensors.push_back(at::empty({sizes[t]}, long_opts));
-    tensors.push_back(at::empty({unit_weights(balanced, t) ? 0 : sizes[t]},
-                                origins.options().dtype(at::kDouble)));
-    table_ray[t] = tensors[2 * t].data_ptr<int64_t>();
-    table_cum[t] = unit_weights(balanced, t) ? nullptr : tensors[2 * t + 1].data_ptr<double>();
-    plan.table[t] = Table{table_ray[t], table_cum[t], sizes[t]};
-  }
+  const Tables tab = make_tables(sizes, balanced, n_pos, n_neg, delta, seed, origins.options());
   at::parallel_for(0, num_chunks, 1, [&](int64_t b0, int64_t b1) {
     for (int64_t b = b0; b < b1; ++b) {
       int64_t next[2] = {count[b], tables > 1 ? count[num_chunks + 1 + b] : 0};
@@ -151,36 +136,29 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> sample_cpu(
       double local[2] = {0.0, 0.0};
       visit_chunk(in, b, balanced, delta, [&](int t, int64_t r, double w) {
         local[t] += w;
-        table_ray[t][next[t]] = r;
-        if (table_cum[t] != nullptr) table_cum[t][next[t]] = base[t] + local[t];
+        tab.out.ray[t][next[t]] = r;
+        if (tab.out.cum[t] != nullptr) tab.out.cum[t][next[t]] = base[t] + local[t];
         ++next[t];
       });
     }
   });
 
   // Sampling: every row independent.
-  plan.n_pos = n_pos;
-  plan.delta = delta;
-  plan.key[0] = static_cast<uint32_t>(static_cast<uint64_t>(seed));
-  plan.key[1] = static_cast<uint32_t>(static_cast<uint64_t>(seed) >> 32);
-  plan.balanced = balanced;
   const int64_t n = n_pos + n_neg;
-  at::Tensor queries = at::empty({n, 4}, origins.options());
-  at::Tensor labels = at::empty({n}, origins.options().dtype(at::kBool));
-  at::Tensor ray_index = at::empty({n}, long_opts);
-  scalar_t* q = queries.data_ptr<scalar_t>();
-  bool* lab = labels.data_ptr<bool>();
-  int64_t* ray = ray_index.data_ptr<int64_t>();
+  auto outputs = empty_outputs(origins, n);
+  scalar_t* q = std::get<0>(outputs).data_ptr<scalar_t>();
+  bool* lab = std::get<1>(outputs).data_ptr<bool>();
+  int64_t* ray = std::get<2>(outputs).data_ptr<int64_t>();
   at::parallel_for(0, n, 4096, [&](int64_t i0, int64_t i1) {
     for (int64_t i = i0; i < i1;) {
       // A batch never mixes positive and negative rows, so it draws from one table.
       int64_t end = std::min(i1, i + kBatch);
       if (balanced && i < n_pos) end = std::min(end, n_pos);
-      sample_batch(in, plan, i, end, q, lab, ray);
+      sample_batch(in, tab.plan, i, end, q, lab, ray);
       i = end;
     }
   });
-  return {queries, labels, ray_index};
+  return outputs;
 }
 
 }  // namespace
@@ -215,19 +193,40 @@ bool check_args(const at::Tensor& origins, const at::Tensor& points, const at::T
   return mode == "balanced";
 }
 
-void check_tables_nonempty(const int64_t* table_sizes, bool balanced, int64_t n_pos,
-                           int64_t n_neg) {
+Tables make_tables(const int64_t* sizes, bool balanced, int64_t n_pos, int64_t n_neg,
+                   double delta, int64_t seed, const at::TensorOptions& options) {
   if (balanced) {
-    UNO_CHECK_ARG(n_pos == 0 || table_sizes[0] > 0, kOp, "pos_mask",
+    UNO_CHECK_ARG(n_pos == 0 || sizes[0] > 0, kOp, "pos_mask",
                   "selects no eligible ray (finite, of non-zero length) but n_pos = ", n_pos);
-    UNO_CHECK_ARG(n_neg == 0 || table_sizes[1] > 0, kOp, "neg_mask",
+    UNO_CHECK_ARG(n_neg == 0 || sizes[1] > 0, kOp, "neg_mask",
                   "selects no eligible ray (finite, of non-zero length) but n_neg = ", n_neg);
   } else {
-    TORCH_CHECK(n_pos + n_neg == 0 || table_sizes[0] > 0, kOp,
+    TORCH_CHECK(n_pos + n_neg == 0 || sizes[0] > 0, kOp,
                 ": arguments 'pos_mask' and 'neg_mask' select no eligible ray (finite, of "
                 "non-zero length) but n_pos + n_neg = ",
                 n_pos + n_neg);
   }
+  Tables tab{{}, {{nullptr, nullptr}, {nullptr, nullptr}}, Plan{}};
+  for (int t = 0; t < num_tables(balanced); ++t) {
+    const bool unit = unit_weights(balanced, t);
+    tab.storage.push_back(at::empty({sizes[t]}, options.dtype(at::kLong)));
+    tab.storage.push_back(at::empty({unit ? 0 : sizes[t]}, options.dtype(at::kDouble)));
+    tab.out.ray[t] = tab.storage[2 * t].data_ptr<int64_t>();
+    tab.out.cum[t] = unit ? nullptr : tab.storage[2 * t + 1].data_ptr<double>();
+    tab.plan.table[t] = Table{tab.out.ray[t], tab.out.cum[t], sizes[t]};
+  }
+  tab.plan.n_pos = n_pos;
+  tab.plan.delta = delta;
+  tab.plan.key[0] = static_cast<uint32_t>(static_cast<uint64_t>(seed));
+  tab.plan.key[1] = static_cast<uint32_t>(static_cast<uint64_t>(seed) >> 32);
+  tab.plan.balanced = balanced;
+  return tab;
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> empty_outputs(const at::Tensor& origins,
+                                                             int64_t n) {
+  return {at::empty({n, 4}, origins.options()), at::empty({n}, origins.options().dtype(at::kBool)),
+          at::empty({n}, origins.options().dtype(at::kLong))};
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> sample_ray_queries_cpu(

@@ -28,15 +28,22 @@
 // Algorithm (same on CPU and CUDA): rays are split into chunks of kChunk; pass 1 sums each
 // chunk's weights in float64 and counts its weighted rays, pass 2 scans the chunk sums, pass 3
 // writes a compacted table per weight set: the rays of positive weight and the inclusive prefix
-// sums of their weights. Sample i draws from Philox(counter = (i within its stream, stream id),
-// key = seed) and finds its ray by an upper-bound binary search of u * total in the table. Every
-// sum has a fixed order, so the output depends only on the inputs and the seed, not on threads.
+// sums of their weights (a table of unit weights, the balanced positives, needs no sums). The
+// table sizes go to the host between passes 2 and 3 (on CUDA a synchronization). Row j of stream
+// (0 balanced positives, 1 balanced negatives, 2 unbalanced) draws Philox4x32-10 with counter
+// (j mod 2^32, j / 2^32, stream, 0) and key (seed mod 2^32, seed / 2^32): words 0-1 give u_ray
+// (53 bits), word 2 u_label, word 3 u_along in (0, 1). Its ray is the first table entry whose
+// prefix sum exceeds u_ray * total (upper-bound binary search). Every sum has a fixed order, so
+// the output depends only on the inputs and the seed, never on threads or runs; CPU and CUDA
+// differ only in the order of the prefix sums, so they choose other rays only where u_ray * total
+// falls within rounding of a boundary.
 #pragma once
 
 #include <ATen/ATen.h>
 
 #include <cstdint>
 #include <tuple>
+#include <vector>
 
 #include "common.h"
 #include "philox.h"
@@ -46,6 +53,8 @@ namespace sampler {
 
 // Rays per chunk of the deterministic prefix sum.
 constexpr int64_t kChunk = 2048;
+
+UNO_HD int64_t chunks(int64_t num_rays) { return (num_rays + kChunk - 1) / kChunk; }
 
 // Philox sub-streams: each kind of row draws from its own stream, indexed by its row within it.
 constexpr uint32_t kStreamPositive = 0;
@@ -219,16 +228,42 @@ UNO_HD Sample place(const RayInputs<scalar_t>& in, const Plan& plan, const Draw&
   return out;
 }
 
-// Argument checks shared by the CPU and CUDA kernels; errors name the argument. Returns whether
-// the mode is balanced.
+// --- Host code shared by the CPU and CUDA kernels (sample_ray_queries.cpp) ---
+
+// Argument checks; errors name the argument. Returns whether the mode is balanced.
 bool check_args(const at::Tensor& origins, const at::Tensor& points, const at::Tensor& times,
                 const at::Tensor& pos_mask, const at::Tensor& neg_mask, int64_t n_pos,
                 int64_t n_neg, double delta, c10::string_view mode, c10::DeviceType device);
 
-// Raises, naming the mask, when a table that rows must be drawn from is empty. table_sizes holds
-// num_tables(balanced) entries.
-void check_tables_nonempty(const int64_t* table_sizes, bool balanced, int64_t n_pos,
-                           int64_t n_neg);
+template <typename scalar_t>
+RayInputs<scalar_t> ray_inputs(const at::Tensor& origins, const at::Tensor& points,
+                               const at::Tensor& times, const at::Tensor& pos_mask,
+                               const at::Tensor& neg_mask) {
+  return {origins.data_ptr<scalar_t>(), points.data_ptr<scalar_t>(), times.data_ptr<scalar_t>(),
+          pos_mask.data_ptr<bool>(),    neg_mask.data_ptr<bool>(),   origins.size(0)};
+}
+
+// Where pass 3 writes the tables (cum == nullptr for a table of unit weights).
+struct TableOut {
+  int64_t* ray[2];
+  double* cum[2];
+};
+
+struct Tables {
+  std::vector<at::Tensor> storage;  // keeps the tables alive
+  TableOut out;
+  Plan plan;
+};
+
+// Raises, naming the mask, when a table that rows must be drawn from is empty; otherwise
+// allocates the tables of the given sizes (num_tables(balanced) entries) on the device of
+// `options` and fills the plan with them and the op's scalars.
+Tables make_tables(const int64_t* sizes, bool balanced, int64_t n_pos, int64_t n_neg,
+                   double delta, int64_t seed, const at::TensorOptions& options);
+
+// Uninitialized (queries [n, 4] in origins' dtype, labels [n] bool, ray_index [n] int64).
+std::tuple<at::Tensor, at::Tensor, at::Tensor> empty_outputs(const at::Tensor& origins,
+                                                             int64_t n);
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> sample_ray_queries_cpu(
     const at::Tensor& origins, const at::Tensor& points, const at::Tensor& times,

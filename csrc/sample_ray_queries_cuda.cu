@@ -10,8 +10,6 @@
 
 #include <cub/block/block_scan.cuh>
 
-#include <vector>
-
 namespace uno {
 namespace sampler {
 namespace {
@@ -20,11 +18,6 @@ constexpr int kScanThreads = 256;     // a block walks its chunk of kChunk rays 
 constexpr int kOffsetThreads = 1024;  // the one block that scans the chunk totals
 constexpr int kSampleThreads = 256;
 static_assert(kChunk % kScanThreads == 0, "a chunk is a whole number of block steps");
-
-struct TableOut {
-  int64_t* ray[2];
-  double* cum[2];  // nullptr for a table of unit weights
-};
 
 // Pass 1 (kWrite = false) stores each chunk's weighted-ray count and weight sum per table in
 // count / weight [tables, num_chunks + 1]. Pass 3 (kWrite = true) reads the chunk offsets pass 2
@@ -143,21 +136,18 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> sample_cuda(
     const at::Tensor& origins, const at::Tensor& points, const at::Tensor& times,
     const at::Tensor& pos_mask, const at::Tensor& neg_mask, int64_t n_pos, int64_t n_neg,
     double delta, int64_t seed, bool balanced) {
-  const RayInputs<scalar_t> in{origins.data_ptr<scalar_t>(), points.data_ptr<scalar_t>(),
-                               times.data_ptr<scalar_t>(),   pos_mask.data_ptr<bool>(),
-                               neg_mask.data_ptr<bool>(),    origins.size(0)};
+  const auto in = ray_inputs<scalar_t>(origins, points, times, pos_mask, neg_mask);
   const int tables = num_tables(balanced);
-  const int64_t num_chunks = (in.num_rays + kChunk - 1) / kChunk;
+  const int64_t num_chunks = chunks(in.num_rays);
   const cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   const auto long_opts = origins.options().dtype(at::kLong);
   const auto double_opts = origins.options().dtype(at::kDouble);
   at::Tensor count = at::zeros({tables, num_chunks + 1}, long_opts);
   at::Tensor weight = at::zeros({tables, num_chunks + 1}, double_opts);
-  TableOut out{{nullptr, nullptr}, {nullptr, nullptr}};
   if (num_chunks > 0) {
     chunk_kernel<scalar_t, false><<<num_chunks, kScanThreads, 0, stream>>>(
         in, balanced, delta, num_chunks, count.data_ptr<int64_t>(), weight.data_ptr<double>(),
-        out);
+        TableOut{{nullptr, nullptr}, {nullptr, nullptr}});
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   }
   offsets_kernel<<<1, kOffsetThreads, 0, stream>>>(count.data_ptr<int64_t>(),
@@ -166,43 +156,26 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> sample_cuda(
 
   // The table sizes come to the host (a synchronization): they size the tables and decide
   // whether a mask selected no ray.
-  const at::Tensor sizes = count.select(1, num_chunks).cpu();
-  check_tables_nonempty(sizes.data_ptr<int64_t>(), balanced, n_pos, n_neg);
-
-  Plan plan{};
-  std::vector<at::Tensor> keep;  // the tables, alive until the sampling kernel is queued
-  for (int t = 0; t < tables; ++t) {
-    const int64_t size = sizes.data_ptr<int64_t>()[t];
-    keep.push_back(at::empty({size}, long_opts));
-    keep.push_back(at::empty({unit_weights(balanced, t) ? 0 : size}, double_opts));
-    out.ray[t] = keep[2 * t].data_ptr<int64_t>();
-    out.cum[t] = unit_weights(balanced, t) ? nullptr : keep[2 * t + 1].data_ptr<double>();
-    plan.table[t] = Table{out.ray[t], out.cum[t], size};
-  }
+  const at::Tensor sizes = count.select(1, num_chunks).cpu().contiguous();
+  const Tables tab = make_tables(sizes.data_ptr<int64_t>(), balanced, n_pos, n_neg, delta, seed,
+                                 origins.options());
   if (num_chunks > 0) {
     chunk_kernel<scalar_t, true><<<num_chunks, kScanThreads, 0, stream>>>(
         in, balanced, delta, num_chunks, count.data_ptr<int64_t>(), weight.data_ptr<double>(),
-        out);
+        tab.out);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   }
 
-  plan.n_pos = n_pos;
-  plan.delta = delta;
-  plan.key[0] = static_cast<uint32_t>(static_cast<uint64_t>(seed));
-  plan.key[1] = static_cast<uint32_t>(static_cast<uint64_t>(seed) >> 32);
-  plan.balanced = balanced;
   const int64_t n = n_pos + n_neg;
-  at::Tensor queries = at::empty({n, 4}, origins.options());
-  at::Tensor labels = at::empty({n}, origins.options().dtype(at::kBool));
-  at::Tensor ray_index = at::empty({n}, long_opts);
+  auto outputs = empty_outputs(origins, n);
   if (n > 0) {
     const int64_t blocks = (n + kSampleThreads - 1) / kSampleThreads;
     sample_kernel<scalar_t><<<blocks, kSampleThreads, 0, stream>>>(
-        in, plan, n, queries.data_ptr<scalar_t>(), labels.data_ptr<bool>(),
-        ray_index.data_ptr<int64_t>());
+        in, tab.plan, n, std::get<0>(outputs).data_ptr<scalar_t>(),
+        std::get<1>(outputs).data_ptr<bool>(), std::get<2>(outputs).data_ptr<int64_t>());
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   }
-  return {queries, labels, ray_index};
+  return outputs;
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> sample_ray_queries_cuda(

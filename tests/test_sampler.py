@@ -19,16 +19,17 @@ P_MIN = 1e-3  # p-value below which a statistical test fails
 
 
 def make_inputs(num_rays, n_pos, n_neg, *, gen, dtype=torch.float32, device="cpu",
-                mode="balanced", delta=0.1, seed=0, lengths=(2.0, 80.0)):
+                mode="balanced", delta=0.1, seed=0, lengths=(2.0, 80.0),
+                time_range=(-0.6, 3.0)):
     """All arguments of the op, in schema order, for LiDAR-like rays.
 
     A sensor at 1.8 m height drives forward at 10 m/s; rays leave it at elevations in
-    [-25, 15] deg with lengths uniform in ``lengths`` (m) and times uniform in [-0.6, 3.0] s:
+    [-25, 15] deg with lengths uniform in ``lengths`` (m) and times uniform in ``time_range`` (s):
     past rays (t <= -0.1) are in neither mask, current rays (-0.1 < t <= 0) only in ``neg_mask``,
     future rays (t > 0) in both.
     """
     f64 = dict(generator=gen, dtype=torch.float64)
-    times = torch.rand(num_rays, **f64) * 3.6 - 0.6
+    times = time_range[0] + torch.rand(num_rays, **f64) * (time_range[1] - time_range[0])
     origins = torch.stack([10.0 * times, 0.5 * torch.sin(times),
                            1.8 + 0.01 * torch.randn(num_rays, **f64)], dim=1)
     azimuth = torch.rand(num_rays, **f64) * 2 * math.pi
@@ -69,6 +70,14 @@ def arc_coordinates(args, out, use_neg=True, use_pos=True):
     along = np.where(labels, neg[ray] + np.linalg.norm(q - p, axis=1),
                      np.linalg.norm(q - s, axis=1))
     return (start[ray] + along) / start[-1]
+
+
+def balanced_parts(args, out):
+    """The positive and the negative rows of a balanced output, each with the arguments of
+    :func:`arc_coordinates` for the segment set it is uniform on."""
+    n = args["n_pos"]
+    return (([t[:n] for t in out], dict(use_neg=False)),
+            ([t[n:] for t in out], dict(use_pos=False)))
 
 
 def check_on_segments(args, out):
@@ -137,12 +146,13 @@ def test_op_matches_reference_in_distribution(device, gen, dtype, mode, num_rays
         check_on_segments(args, out)
         draw_sets_respected(args, out)
     if mode == "balanced":
-        for rows, use in ((slice(0, n), dict(use_neg=False)), (slice(n, 2 * n), dict(use_pos=False))):
-            x = arc_coordinates(args, [t[rows] for t in ours], **use)
-            y = arc_coordinates(args, [t[rows] for t in ref], **use)
+        pairs = zip(balanced_parts(args, ours), balanced_parts(args, ref))
+        for (rows, use), (ref_rows, _) in pairs:
+            x, y = arc_coordinates(args, rows, **use), arc_coordinates(args, ref_rows, **use)
             assert stats.ks_2samp(x, y).pvalue > P_MIN
     else:
-        assert stats.ks_2samp(arc_coordinates(args, ours), arc_coordinates(args, ref)).pvalue > P_MIN
+        x, y = arc_coordinates(args, ours), arc_coordinates(args, ref)
+        assert stats.ks_2samp(x, y).pvalue > P_MIN
         table = [[ours[1].sum().item(), (~ours[1]).sum().item()],
                  [ref[1].sum().item(), (~ref[1]).sum().item()]]
         assert stats.fisher_exact(table).pvalue > P_MIN
@@ -156,13 +166,9 @@ def test_positions_uniform_on_union_of_segments(device, gen, mode):
     args = make_inputs(300, n, n, gen=gen, device=device, mode=mode, delta=1.0, seed=5,
                        dtype=torch.float64)
     out = uno_ext.sample_ray_queries(**args)
-    if mode == "balanced":
-        pos_rows = [t[:n] for t in out]
-        neg_rows = [t[n:] for t in out]
-        assert stats.kstest(arc_coordinates(args, pos_rows, use_neg=False), "uniform").pvalue > P_MIN
-        assert stats.kstest(arc_coordinates(args, neg_rows, use_pos=False), "uniform").pvalue > P_MIN
-    else:
-        assert stats.kstest(arc_coordinates(args, out), "uniform").pvalue > P_MIN
+    parts = balanced_parts(args, out) if mode == "balanced" else [(out, {})]
+    for rows, use in parts:
+        assert stats.kstest(arc_coordinates(args, rows, **use), "uniform").pvalue > P_MIN
 
 
 def test_uniformity_test_rejects_a_biased_sampler(gen):
@@ -254,7 +260,7 @@ def test_python_philox_matches_random123_known_answers():
 
 
 def expected_uniforms(seed, stream, rows):
-    """(u_ray, u_label, u_along) of each row of a stream, as csrc/sample_ray_queries.h draws them."""
+    """(u_ray, u_label, u_along) of each row of a stream, as csrc/sample_ray_queries.h says."""
     key = (seed & 0xFFFFFFFF, (seed >> 32) & 0xFFFFFFFF)
     out = []
     for j in range(rows):
