@@ -28,5 +28,6 @@ if _C.torch_version != torch.__version__.split("+")[0]:
 
 from . import reference  # noqa: E402
 from ._build_info import build_info  # noqa: E402
+from .render import render_depth  # noqa: E402
 
-__all__ = ["build_info", "reference", "__version__"]
+__all__ = ["build_info", "reference", "__version__", "render_depth"]
