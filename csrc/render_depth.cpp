@@ -8,6 +8,11 @@
 
 #include <algorithm>
 #include <limits>
+#include <type_traits>
+
+#if defined(__SSE__)
+#include <xmmintrin.h>
+#endif
 
 namespace uno {
 namespace {
@@ -38,98 +43,146 @@ void check_step(double step, const char* op) {
   UNO_CHECK_ARG(step > 0, op, "step", "must be positive, got ", step);
 }
 
+// Transmittance decays through the subnormal range after a surface, where x86 arithmetic is ~100x
+// slower; flushing subnormals to zero (as the CUDA build's --use_fast_math does for float32) costs
+// under 1e-37 of absolute accuracy. Scoped to one task of a parallel loop.
+class FlushSubnormals {
+ public:
+#if defined(__SSE__)
+  FlushSubnormals() : saved_(_mm_getcsr()) { _mm_setcsr(saved_ | kFlushToZero | kDenormalsAreZero); }
+  ~FlushSubnormals() { _mm_setcsr(saved_); }
+
+ private:
+  static constexpr unsigned kFlushToZero = 0x8000, kDenormalsAreZero = 0x0040;
+  unsigned saved_;
+#endif
+};
+
 // Rays per task: enough samples to amortise scheduling, never fewer than one ray.
 int64_t grain_rays(int64_t samples) { return std::max<int64_t>(1, 16384 / samples); }
 
+// One ray's scan is a chain of dependent operations, so the scans below run kInterleave rays at a
+// time for their chains to overlap in the pipeline. Each ray's arithmetic is unchanged, so results
+// do not depend on the grouping or the thread count.
+constexpr int kInterleave = 8;
+
+// Calls body(std::integral_constant<int, N>{}, first_ray) for groups of N = kInterleave rays, then
+// for the single rays left over, in parallel over tasks of rays.
+template <typename Body>
+void for_ray_groups(int64_t rays, int64_t samples, const Body& body) {
+  at::parallel_for(0, rays, grain_rays(samples), [&](int64_t begin, int64_t end) {
+    const FlushSubnormals flush;
+    int64_t r = begin;
+    for (; r + kInterleave <= end; r += kInterleave) {
+      body(std::integral_constant<int, kInterleave>{}, r);
+    }
+    for (; r < end; ++r) body(std::integral_constant<int, 1>{}, r);
+  });
+}
+
+// Stops at the first hit, so rays go one at a time.
 template <typename T>
 void threshold_forward(const T* occ, T* out, int64_t rays, int64_t samples, T step, T tau) {
   at::parallel_for(0, rays, grain_rays(samples), [&](int64_t begin, int64_t end) {
     for (int64_t r = begin; r < end; ++r) {
       const T* row = occ + r * samples;
-      int64_t first = samples - 1;
-      for (int64_t i = 0; i < samples; ++i) {
-        if (row[i] > tau) {
-          first = i;
-          break;
-        }
-      }
-      out[r] = sample_depth(step, first);
+      const T* hit = std::find_if(row, row + samples, [tau](T o) { return o > tau; });
+      out[r] = sample_depth(step, std::min<int64_t>(hit - row, samples - 1));
     }
   });
 }
 
 template <typename T>
 void expected_forward(const T* occ, T* out, int64_t rays, int64_t samples, T step) {
-  at::parallel_for(0, rays, grain_rays(samples), [&](int64_t begin, int64_t end) {
-    for (int64_t r = begin; r < end; ++r) {
-      const T* row = occ + r * samples;
-      T transmittance = 1, depth = 0;
-      for (int64_t i = 0; i < samples; ++i) {
-        depth += sample_depth(step, i) * transmittance * row[i];
-        transmittance *= T(1) - row[i];
+  for_ray_groups(rays, samples, [&](auto group, int64_t first_ray) {
+    constexpr int N = decltype(group)::value;
+    const T* row = occ + first_ray * samples;
+    T transmittance[N], depth[N];
+    std::fill_n(transmittance, N, T(1));
+    std::fill_n(depth, N, T(0));
+    for (int64_t i = 0; i < samples; ++i) {
+      const T d = sample_depth(step, i);
+      for (int k = 0; k < N; ++k) {
+        const T o = row[k * samples + i];
+        depth[k] += d * transmittance[k] * o;
+        transmittance[k] *= T(1) - o;
       }
-      out[r] = depth;
     }
+    std::copy_n(depth, N, out + first_ray);
   });
 }
 
 template <typename T>
 void free_space_forward(const T* occ, T* out, int64_t rays, int64_t samples) {
-  at::parallel_for(0, rays, grain_rays(samples), [&](int64_t begin, int64_t end) {
-    for (int64_t r = begin; r < end; ++r) {
-      const T* row = occ + r * samples;
-      T* out_row = out + r * samples;
-      T running = -std::numeric_limits<T>::infinity();
-      for (int64_t i = 0; i < samples; ++i) {
-        running = cummax_combine(running, row[i]);
-        out_row[i] = T(1) - running;
+  for_ray_groups(rays, samples, [&](auto group, int64_t first_ray) {
+    constexpr int N = decltype(group)::value;
+    const T* row = occ + first_ray * samples;
+    T* out_row = out + first_ray * samples;
+    T running[N];
+    std::fill_n(running, N, -std::numeric_limits<T>::infinity());
+    for (int64_t i = 0; i < samples; ++i) {
+      for (int k = 0; k < N; ++k) {
+        running[k] = cummax_combine(running[k], row[k * samples + i]);
+        out_row[k * samples + i] = T(1) - running[k];
       }
     }
   });
 }
 
-// Forward pass stores T_i in grad_occ, the reverse pass replaces it with the gradient.
+// A forward pass stores T_i in grad_occ, the reverse pass replaces it with the gradient.
 template <typename T>
 void expected_backward(const T* grad, const T* occ, T* grad_occ, int64_t rays, int64_t samples,
                        T step) {
-  at::parallel_for(0, rays, grain_rays(samples), [&](int64_t begin, int64_t end) {
-    for (int64_t r = begin; r < end; ++r) {
-      const T* row = occ + r * samples;
-      T* out_row = grad_occ + r * samples;
-      T transmittance = 1;
-      for (int64_t i = 0; i < samples; ++i) {
-        out_row[i] = transmittance;
-        transmittance *= T(1) - row[i];
+  for_ray_groups(rays, samples, [&](auto group, int64_t first_ray) {
+    constexpr int N = decltype(group)::value;
+    const T* row = occ + first_ray * samples;
+    T* out_row = grad_occ + first_ray * samples;
+    T transmittance[N], a_next[N];
+    std::fill_n(transmittance, N, T(1));
+    std::fill_n(a_next, N, T(0));  // A_{S-1}
+    for (int64_t i = 0; i < samples; ++i) {
+      for (int k = 0; k < N; ++k) {
+        out_row[k * samples + i] = transmittance[k];
+        transmittance[k] *= T(1) - row[k * samples + i];
       }
-      T a_next = 0;  // A_{S-1}
-      for (int64_t i = samples - 1; i >= 0; --i) {
-        const T depth = sample_depth(step, i);
-        out_row[i] = expected_grad(grad[r], out_row[i], depth, a_next);
-        a_next = expected_map(row[i], depth)(a_next);
+    }
+    for (int64_t i = samples - 1; i >= 0; --i) {
+      const T depth = sample_depth(step, i);
+      for (int k = 0; k < N; ++k) {
+        T& out = out_row[k * samples + i];
+        out = expected_grad(grad[first_ray + k], out, depth, a_next[k]);
+        a_next[k] = expected_map(row[k * samples + i], depth)(a_next[k]);
       }
     }
   });
 }
 
-// Forward pass marks the records (1 where the sample takes over the running maximum) in grad_occ,
-// the reverse pass replaces the marks with the gradient.
+// A forward pass marks the records (1 where the sample takes over the running maximum) in
+// grad_occ, the reverse pass replaces the marks with the gradient.
 template <typename T>
 void free_space_backward(const T* grad, const T* occ, T* grad_occ, int64_t rays, int64_t samples) {
-  at::parallel_for(0, rays, grain_rays(samples), [&](int64_t begin, int64_t end) {
-    for (int64_t r = begin; r < end; ++r) {
-      const T* row = occ + r * samples;
-      const T* grad_row = grad + r * samples;
-      T* out_row = grad_occ + r * samples;
-      T running = -std::numeric_limits<T>::infinity();
-      for (int64_t i = 0; i < samples; ++i) {
-        out_row[i] = cummax_takes(row[i], running) ? T(1) : T(0);
-        running = cummax_combine(running, row[i]);
+  for_ray_groups(rays, samples, [&](auto group, int64_t first_ray) {
+    constexpr int N = decltype(group)::value;
+    const T* row = occ + first_ray * samples;
+    const T* grad_row = grad + first_ray * samples;
+    T* out_row = grad_occ + first_ray * samples;
+    T running[N], carried[N];
+    std::fill_n(running, N, -std::numeric_limits<T>::infinity());
+    std::fill_n(carried, N, T(0));
+    for (int64_t i = 0; i < samples; ++i) {
+      for (int k = 0; k < N; ++k) {
+        const T o = row[k * samples + i];
+        out_row[k * samples + i] = cummax_takes(o, running[k]) ? T(1) : T(0);
+        running[k] = cummax_combine(running[k], o);
       }
-      T carried = 0;
-      for (int64_t i = samples - 1; i >= 0; --i) {
-        const bool record = out_row[i] != T(0);
-        out_row[i] = free_space_grad(record, grad_row[i], carried);
-        carried = free_space_map(record, grad_row[i])(carried);
+    }
+    for (int64_t i = samples - 1; i >= 0; --i) {
+      for (int k = 0; k < N; ++k) {
+        T& out = out_row[k * samples + i];
+        const bool record = out != T(0);
+        const T g = grad_row[k * samples + i];
+        out = free_space_grad(record, g, carried[k]);
+        carried[k] = free_space_map(record, g)(carried[k]);
       }
     }
   });

@@ -57,10 +57,11 @@ UNO_HD bool is_nan(T x) {
   return x != x;
 }
 
-// torch.cummax's update rule: does value x replace the running maximum m?
+// torch.cummax's update rule, isnan(x) || (!isnan(m) && x >= m): does value x replace the running
+// maximum m? (x >= m is false for a NaN m, so the middle test is implied.)
 template <typename T>
 UNO_HD bool cummax_takes(T x, T m) {
-  return is_nan(x) || (!is_nan(m) && x >= m);
+  return is_nan(x) || x >= m;
 }
 
 // The running maximum after seeing `left` then `right` (associative, so warps can scan it).
