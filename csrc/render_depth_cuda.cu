@@ -3,10 +3,11 @@
 // maxima and the backward's affine maps across lanes, and a per-ray carry links the chunks.
 // Products, not sums of log(1 - o), so o = 1 stays exact.
 //
-// The backward needs values from both ends of the ray (T_i from the left, A_i from the right): a
-// first pass stores the left carry at every chunk's start in a small scratch buffer ([R, chunks]),
-// and a second pass walks the chunks right to left, recomputing the left prefix within each chunk
-// from its stored carry. The second read of the ray mostly hits L2.
+// The backward needs values from both ends of the ray (T_i or the running maximum from the left,
+// the affine carry from the right): a first pass walks the chunks left to right and stores what the
+// second, right-to-left pass needs in a small scratch buffer: for "expected" the transmittance at
+// every chunk's start ([R, chunks]; pass 2 re-reads occ, partly from L2), for "free_space" one bit
+// per sample marking the records ([R, chunks, V] words; pass 2 reads grad only).
 #include "render_depth.h"
 
 #include <ATen/Dispatch.h>
@@ -295,33 +296,47 @@ __global__ void __launch_bounds__(kWarp* kWarpsPerBlock)
   }
 }
 
+// Pass 1 finds the records (samples that take over the running maximum) and stores them as bits,
+// one ballot word per lane sample slot v: bit l of word v of chunk k is sample k*32V + l*V + v.
+// Pass 2 then reads only the bits and grad, so occ crosses memory once.
 template <typename T, bool kAligned>
 __global__ void __launch_bounds__(kWarp* kWarpsPerBlock)
     free_space_backward_kernel(const T* __restrict__ grad, const T* __restrict__ occ,
-                               T* __restrict__ grad_occ, T* __restrict__ carries, int64_t rays,
-                               int64_t samples, int64_t chunks) {
+                               T* __restrict__ grad_occ, uint32_t* __restrict__ records,
+                               int64_t rays, int64_t samples, int64_t chunks) {
   const auto [ray, lane] = ray_and_lane();
   if (ray >= rays) return;
   const CummaxScan<T> scan;
   const T* row = occ + ray * samples;
   const T* grad_row = grad + ray * samples;
   T* out_row = grad_occ + ray * samples;
-  T* ray_carries = carries + ray * chunks;
-  store_chunk_carries<T, kAligned>(row, ray_carries, samples, chunks, lane, scan);
+  // Lane v < V writes word v of each chunk and is the one that reads it back in pass 2.
+  uint32_t* ray_records = records + ray * chunks * kVec<T>;
+
+  T carry = scan.identity();
+  for (int64_t k = 0; k < chunks; ++k) {
+    const int64_t first = k * kChunk<T> + int64_t(lane) * kVec<T>;
+    const Pack<T> o = load_pack<T, kAligned>(row, first, samples, scan.fill());
+    T running = chunk_prefix(scan.lane_total(o), carry, lane, scan);
+    uint32_t word = 0;
+#pragma unroll
+    for (int v = 0; v < kVec<T>; ++v) {
+      const uint32_t bits =
+          __ballot_sync(kFullMask, first + v < samples && cummax_takes(o.v[v], running));
+      if (lane == v) word = bits;
+      running = cummax_combine(running, o.v[v]);
+    }
+    if (lane < kVec<T>) ray_records[k * kVec<T> + lane] = word;
+  }
 
   T carried = 0;  // gradient passed left from beyond the last sample
   for (int64_t k = chunks - 1; k >= 0; --k) {
     const int64_t first = k * kChunk<T> + int64_t(lane) * kVec<T>;
-    const Pack<T> o = load_pack<T, kAligned>(row, first, samples, scan.fill());
     const Pack<T> g = load_pack<T, kAligned>(grad_row, first, samples, T(0));
-    T left_carry = load_chunk_carry(ray_carries, k, lane);
-    T running = chunk_prefix(scan.lane_total(o), left_carry, lane, scan);
+    const uint32_t word = lane < kVec<T> ? ray_records[k * kVec<T> + lane] : 0u;
     bool record[kVec<T>];
 #pragma unroll
-    for (int v = 0; v < kVec<T>; ++v) {
-      record[v] = first + v < samples && cummax_takes(o.v[v], running);
-      running = cummax_combine(running, o.v[v]);
-    }
+    for (int v = 0; v < kVec<T>; ++v) record[v] = (__shfl_sync(kFullMask, word, v) >> lane) & 1u;
     Affine<T> lane_map{T(0), T(1)};
 #pragma unroll
     for (int v = kVec<T> - 1; v >= 0; --v)
@@ -413,25 +428,27 @@ at::Tensor render_depth_backward_cuda(const at::Tensor& grad, const at::Tensor& 
   const cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES(occ.scalar_type(), "render_depth_backward", [&] {
     const int64_t chunks = (samples + kChunk<scalar_t> - 1) / kChunk<scalar_t>;
-    at::Tensor carries = at::empty({rays * chunks}, occ.options());
     const scalar_t* g = grad.const_data_ptr<scalar_t>();
     const scalar_t* o = occ.const_data_ptr<scalar_t>();
     scalar_t* out = grad_occ.mutable_data_ptr<scalar_t>();
-    scalar_t* c = carries.mutable_data_ptr<scalar_t>();
-    const bool aligned = m == RenderMode::kExpected ? vector_aligned<scalar_t>(samples, {o, out})
-                                                    : vector_aligned<scalar_t>(samples, {g, o, out});
-    with_alignment(aligned, [&](auto tag) {
-      constexpr bool kAligned = decltype(tag)::value;
-      const dim3 block(kWarp * kWarpsPerBlock);
-      if (m == RenderMode::kExpected) {
-        expected_backward_kernel<scalar_t, kAligned><<<blocks, block, 0, stream>>>(
-            g, o, out, c, rays, samples, chunks, static_cast<scalar_t>(step));
-      } else {
-        free_space_backward_kernel<scalar_t, kAligned><<<blocks, block, 0, stream>>>(
-            g, o, out, c, rays, samples, chunks);
-      }
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-    });
+    const dim3 block(kWarp * kWarpsPerBlock);
+    if (m == RenderMode::kExpected) {
+      at::Tensor carries = at::empty({rays * chunks}, occ.options());
+      with_alignment(vector_aligned<scalar_t>(samples, {o, out}), [&](auto tag) {
+        expected_backward_kernel<scalar_t, decltype(tag)::value><<<blocks, block, 0, stream>>>(
+            g, o, out, carries.mutable_data_ptr<scalar_t>(), rays, samples, chunks,
+            static_cast<scalar_t>(step));
+        C10_CUDA_KERNEL_LAUNCH_CHECK();
+      });
+    } else {
+      at::Tensor records = at::empty({rays * chunks * kVec<scalar_t>}, occ.options().dtype(at::kInt));
+      uint32_t* bits = reinterpret_cast<uint32_t*>(records.mutable_data_ptr<int32_t>());
+      with_alignment(vector_aligned<scalar_t>(samples, {g, o, out}), [&](auto tag) {
+        free_space_backward_kernel<scalar_t, decltype(tag)::value><<<blocks, block, 0, stream>>>(
+            g, o, out, bits, rays, samples, chunks);
+        C10_CUDA_KERNEL_LAUNCH_CHECK();
+      });
+    }
   });
   return grad_occ;
 }

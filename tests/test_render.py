@@ -11,7 +11,7 @@ from uno_ext import reference
 DTYPES = [torch.float32, torch.float64]
 MODES = ["threshold", "expected", "free_space"]
 GRAD_MODES = ["expected", "free_space"]
-SIZES = [(1, 1), (3, 2), (7, 17), (64, 300), (129, 1000)]
+SIZES = [(1, 1), (3, 2), (7, 17), (64, 300), (129, 1000), (5, 5000)]  # 5000: > 32 CUDA chunks
 STEP = 0.1
 
 
@@ -19,7 +19,8 @@ def render_inputs(rays, samples, dtype=torch.float32, device="cpu", gen=None, di
     """Occupancy ``[rays, samples]`` shaped like a model's along LiDAR rays.
 
     Mostly free space (sigmoid of logits around -4) with one surface bump per ray at a random
-    depth, so transmittance decays over the whole ray rather than vanishing after a few samples.
+    depth: transmittance stays high up to the surface and drops there, as along real rays (uniform
+    noise would drive it to zero within a few samples and leave most gradients zero).
     ``distinct`` instead gives well-separated distinct values (gap ``1 / (rays * samples)``), so
     cummax has no ties and finite differences do not flip it.
     """
@@ -27,12 +28,12 @@ def render_inputs(rays, samples, dtype=torch.float32, device="cpu", gen=None, di
         n = rays * samples
         occ = (torch.randperm(n, generator=gen, dtype=torch.float64) + 0.5) / max(n, 1)
         return occ.view(rays, samples).to(dtype=dtype, device=device)
-    i = torch.arange(samples, dtype=torch.float64)
-    surface = torch.rand(rays, 1, generator=gen, dtype=torch.float64) * samples
-    width = 1 + 4 * torch.rand(rays, 1, generator=gen, dtype=torch.float64)
-    logits = -4 + 1.5 * torch.randn(rays, samples, generator=gen, dtype=torch.float64)
-    logits = logits + 10 * torch.exp(-(((i - surface) / width) ** 2))
-    return torch.sigmoid(logits).to(dtype=dtype, device=device)
+    i = torch.arange(samples, dtype=dtype)
+    surface = torch.rand(rays, 1, generator=gen, dtype=dtype) * samples
+    width = 1 + 4 * torch.rand(rays, 1, generator=gen, dtype=dtype)
+    logits = torch.randn(rays, samples, generator=gen, dtype=dtype).mul_(1.5).sub_(4)
+    logits += (i - surface).div_(width).square_().neg_().exp_().mul_(10)  # in place: bench scale
+    return logits.sigmoid_().to(device)
 
 
 def tolerances(dtype):
@@ -109,6 +110,14 @@ def test_exact_zeros_and_ones(device, dtype, mode, gen):
 def test_free_space_ties_follow_cummax(device, dtype, gen):
     occ = (render_inputs(40, 130, dtype, device, gen) * 4).round() / 4  # many equal values
     assert_matches_reference(occ, "free_space", gen)
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_view_at_an_odd_offset(device, dtype, mode, gen):
+    """A contiguous view whose data does not start on a 16-byte boundary (no vector loads)."""
+    flat = render_inputs(1, 12 * 256 + 1, dtype, device, gen).view(-1)
+    assert_matches_reference(flat[1:].view(12, 256), mode, gen)
 
 
 @pytest.mark.parametrize("mode", MODES)
