@@ -28,5 +28,7 @@ if _C.torch_version != torch.__version__.split("+")[0]:
 
 from . import reference  # noqa: E402
 from ._build_info import build_info  # noqa: E402
+from .raycast import grid_raycast, grid_raycast_first_hit, grid_raycast_visibility  # noqa: E402
 
-__all__ = ["build_info", "reference", "__version__"]
+__all__ = ["build_info", "reference", "__version__",
+           "grid_raycast", "grid_raycast_first_hit", "grid_raycast_visibility"]
