@@ -167,18 +167,29 @@ UNO_HD void traverse(const GridSpec& g, const double o[3], const double e[3], Vi
 
   const int64_t stride[3] = {1, g.n[0], g.n[0] * g.n[1]};
   int64_t flat = c[0] * stride[0] + c[1] * stride[1] + c[2] * stride[2];
-  // Each pass moves one axis one cell forward, so this ends within nx + ny + nz passes.
-  while (true) {
-    int a = 0;
-    if (t_next[1] < t_next[a]) a = 1;
-    if (t_next[2] < t_next[a]) a = 2;
-    if (fmin(t_next[a], t_end) > t && visit(flat, t)) return;
-    if (!(t_next[a] < t_end)) return;
+  // Leaves the current cell along axis a; false once the segment ends or leaves the grid. Called
+  // with literal axes only, so the per-axis arrays stay in registers on the GPU.
+  auto leave_along = [&](int a) -> bool {
+    if (fmin(t_next[a], t_end) > t && visit(flat, t)) return false;
+    if (!(t_next[a] < t_end)) return false;
     c[a] += step[a];
-    if (c[a] < 0 || c[a] >= g.n[a]) return;
+    if (c[a] < 0 || c[a] >= g.n[a]) return false;
     flat += step[a] * stride[a];
     t = fmax(t, t_next[a]);
     t_next[a] = plane_crossing(g, a, c[a] + (step[a] > 0 ? 1 : 0), o[a], inv_d[a]);
+    return true;
+  };
+  // Each pass moves one axis one cell forward, so this ends within nx + ny + nz passes.
+  while (true) {
+    bool more;
+    if (t_next[0] <= t_next[1] && t_next[0] <= t_next[2]) {
+      more = leave_along(0);
+    } else if (t_next[1] <= t_next[2]) {
+      more = leave_along(1);
+    } else {
+      more = leave_along(2);
+    }
+    if (!more) return;
   }
 }
 
