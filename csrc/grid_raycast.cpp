@@ -67,26 +67,28 @@ GridSpec check_visibility_args(const at::Tensor& origins, const at::Tensor& poin
 
 }  // namespace raycast
 
+namespace {
+
+template <typename scalar_t, class PerRay>
+void for_each_ray(const at::Tensor& origins, const at::Tensor& ends, const PerRay& f) {
+  const scalar_t* o = origins.const_data_ptr<scalar_t>();
+  const scalar_t* e = ends.const_data_ptr<scalar_t>();
+  at::parallel_for(0, origins.size(0), raycast::kRaysPerTask, [&](int64_t begin, int64_t end) {
+    for (int64_t r = begin; r < end; ++r) raycast::run_ray(o, e, r, f);
+  });
+}
+
+}  // namespace
+
 at::Tensor grid_raycast_first_hit_cpu(const at::Tensor& origins, const at::Tensor& ends,
                                       const at::Tensor& occupancy, c10::ArrayRef<double> lower,
                                       c10::ArrayRef<double> voxel_size) {
   const raycast::GridSpec g = raycast::check_first_hit_args(origins, ends, occupancy, lower,
                                                             voxel_size, c10::DeviceType::CPU);
-  const int64_t rays = origins.size(0);
-  at::Tensor depth = at::empty({rays}, origins.options());
-  const bool* occ = occupancy.const_data_ptr<bool>();
+  at::Tensor depth = at::empty({origins.size(0)}, origins.options());
   AT_DISPATCH_FLOATING_TYPES(origins.scalar_type(), "grid_raycast_first_hit_cpu", [&] {
-    const scalar_t* o = origins.const_data_ptr<scalar_t>();
-    const scalar_t* e = ends.const_data_ptr<scalar_t>();
-    scalar_t* out = depth.mutable_data_ptr<scalar_t>();
-    at::parallel_for(0, rays, raycast::kRaysPerTask, [&](int64_t begin, int64_t end) {
-      for (int64_t r = begin; r < end; ++r) {
-        double a[3], b[3];
-        raycast::load_point(o, r, a);
-        raycast::load_point(e, r, b);
-        out[r] = static_cast<scalar_t>(raycast::first_hit_depth(g, a, b, occ));
-      }
-    });
+    for_each_ray<scalar_t>(origins, ends, raycast::FirstHitRay<scalar_t>{
+        g, occupancy.const_data_ptr<bool>(), depth.mutable_data_ptr<scalar_t>()});
   });
   return depth;
 }
@@ -97,29 +99,12 @@ at::Tensor grid_raycast_visibility_cpu(const at::Tensor& origins, const at::Tens
                                        c10::ArrayRef<int64_t> shape) {
   const raycast::GridSpec g = raycast::check_visibility_args(origins, points, lower, voxel_size,
                                                              shape, c10::DeviceType::CPU);
-  const int64_t rays = origins.size(0);
   at::Tensor codes = at::zeros({shape[2], shape[1], shape[0]}, origins.options().dtype(at::kByte));
   uint8_t* out = codes.mutable_data_ptr<uint8_t>();
   AT_DISPATCH_FLOATING_TYPES(origins.scalar_type(), "grid_raycast_visibility_cpu", [&] {
-    const scalar_t* o = origins.const_data_ptr<scalar_t>();
-    const scalar_t* p = points.const_data_ptr<scalar_t>();
     // Two passes (all free marks, then all occupied marks) make the max over rays race-free.
-    at::parallel_for(0, rays, raycast::kRaysPerTask, [&](int64_t begin, int64_t end) {
-      for (int64_t r = begin; r < end; ++r) {
-        double a[3], b[3];
-        raycast::load_point(o, r, a);
-        raycast::load_point(p, r, b);
-        raycast::mark_free_cells(g, a, b, out);
-      }
-    });
-    at::parallel_for(0, rays, 4096, [&](int64_t begin, int64_t end) {
-      for (int64_t r = begin; r < end; ++r) {
-        double a[3], b[3];
-        raycast::load_point(o, r, a);
-        raycast::load_point(p, r, b);
-        raycast::mark_point_cell(g, a, b, out);
-      }
-    });
+    for_each_ray<scalar_t>(origins, points, raycast::MarkFreeRay{g, out});
+    for_each_ray<scalar_t>(origins, points, raycast::MarkPointRay{g, out});
   });
   return codes;
 }

@@ -249,6 +249,42 @@ UNO_HD void mark_point_cell(const GridSpec& g, const double o[3], const double p
   if (cell >= 0) raise_code(codes + cell, kOccupied);
 }
 
+// Per-ray work, f(r, o, e) with ray r's endpoints in float64: the CPU loop and the CUDA kernel both
+// run these through run_ray, so the two backends share everything but the loop over rays.
+template <typename scalar_t>
+struct FirstHitRay {
+  GridSpec g;
+  const bool* occupancy;
+  scalar_t* depth;
+  UNO_HD void operator()(int64_t r, const double o[3], const double e[3]) const {
+    depth[r] = static_cast<scalar_t>(first_hit_depth(g, o, e, occupancy));
+  }
+};
+
+struct MarkFreeRay {
+  GridSpec g;
+  uint8_t* codes;
+  UNO_HD void operator()(int64_t, const double o[3], const double p[3]) const {
+    mark_free_cells(g, o, p, codes);
+  }
+};
+
+struct MarkPointRay {
+  GridSpec g;
+  uint8_t* codes;
+  UNO_HD void operator()(int64_t, const double o[3], const double p[3]) const {
+    mark_point_cell(g, o, p, codes);
+  }
+};
+
+template <typename scalar_t, class PerRay>
+UNO_HD void run_ray(const scalar_t* origins, const scalar_t* ends, int64_t r, const PerRay& f) {
+  double o[3], e[3];
+  load_point(origins, r, o);
+  load_point(ends, r, e);
+  f(r, o, e);
+}
+
 // Host side (csrc/grid_raycast.cpp): argument checks shared by the CPU and CUDA kernels, which
 // also build the GridSpec, and the CPU kernels (called by bench/cpp through the dispatcher).
 GridSpec check_first_hit_args(const at::Tensor& origins, const at::Tensor& ends,
