@@ -1,0 +1,39 @@
+"""The data commands: BEV pictures of sweeps and pseudo-labels, and scene statistics."""
+
+import matplotlib.image as mpimg
+
+from uno.data import stats
+from uno.data.pseudo_labels import main as pseudo_labels_main
+from uno.viz import bev
+
+AV2 = "/work/shared/data/av2_sensor_sample"
+
+
+def _png(path):
+    img = mpimg.imread(path)
+    assert img.ndim == 3 and img.shape[0] > 400 and img.shape[1] > 400
+    assert img[..., :3].std() > 0.05  # not a blank canvas
+
+
+def test_bev_of_a_synthetic_sweep(tmp_path, capsys):
+    bev.main(["--out", str(tmp_path / "s.png"), "--seed", "2", "--sweep", "10"])
+    _png(tmp_path / "s.png")
+    assert "boxes" in capsys.readouterr().out
+
+
+def test_bev_of_an_av2_sweep(tmp_path, capsys):
+    bev.main(["--out", str(tmp_path / "a.png"), "--dataset", "av2", "--root", AV2, "--sweep", "0"])
+    _png(tmp_path / "a.png")
+    assert "99229 points" in capsys.readouterr().out
+
+
+def test_pseudo_label_picture_on_av2(tmp_path, capsys):
+    pseudo_labels_main(["--root", AV2, "--out", str(tmp_path / "y.png"), "--n", "3000"])
+    _png(tmp_path / "y.png")
+    assert "3000 positives, 3000 negatives" in capsys.readouterr().out
+
+
+def test_stats_prints_a_row_per_seed_and_the_mean(capsys):
+    stats.main(["--seeds", "2", "--preset", "small", "--every", "4"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 4 and lines[-1].startswith("mean")

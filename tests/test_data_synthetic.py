@@ -1,0 +1,143 @@
+"""Synthetic world: determinism, LiDAR returns against the exact oracle, the oracle against brute
+force, the analytic ray tests against ray marching, and how busy the scenes are."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from uno.data import SyntheticConfig, SyntheticDataset, SyntheticWorld, pseudo_labels
+from uno.data.stats import scene_statistics
+from uno.data.synthetic.agents import MOVING_SPEED
+from uno.data.synthetic.config import LidarConfig
+from uno.data.synthetic.primitives import (BOX, CYLINDER, SPHEROID, inside, planar_hits, posed,
+                                           prism_beam_hits, spheroid_beam_hits)
+
+CLEAN = SyntheticConfig(lidar=replace(LidarConfig(), range_noise_m=0.0, dropout=0.0))
+
+
+@pytest.fixture(scope="module")
+def world():
+    return SyntheticWorld(3, CLEAN)
+
+
+def world_rays(world, k):
+    sweep, label = world.sweep(k)
+    log = world.log()
+    R, t = log.poses.interpolate(np.array([sweep.timestamp_ns]))
+    p = sweep.points.astype(np.float64) @ R[0].T + t[0]
+    emit = sweep.timestamp_ns + np.round(sweep.offset_s.astype(np.float64) * 1e9).astype(np.int64)
+    Re, te = log.poses.interpolate(emit)
+    o = np.einsum("nij,nj->ni", Re, log.sensor_origins()[sweep.sensor]) + te
+    return sweep, label, o, p, sweep.offset_s + k * world.rig.period
+
+
+def test_same_seed_same_world_other_seed_other_world():
+    cfg = SyntheticConfig.preset("small")
+    a, b, c = SyntheticWorld(5, cfg).sweep(7)[0], SyntheticWorld(5, cfg).sweep(7)[0], SyntheticWorld(6, cfg).sweep(7)[0]
+    np.testing.assert_array_equal(a.points, b.points)
+    assert len(a) != len(c) or not np.array_equal(a.points, c.points)
+
+
+def test_returns_lie_on_the_oracle_surfaces(world):
+    sweep, label, o, p, t = world_rays(world, 40)
+    assert 90_000 < len(sweep) < 130_000
+    assert set(np.unique(sweep.sensor)) == {0, 1}
+    assert 0 <= sweep.offset_s.min() and sweep.offset_s.max() < world.rig.period
+    u = (p - o) / np.linalg.norm(p - o, axis=1, keepdims=True)
+    inward = world.occupancy(p + 0.01 * u, t)
+    outward = world.occupancy(p - 0.01 * u, t)
+    assert inward.mean() > 0.995 and inward[label >= 0].mean() > 0.99
+    assert (~outward).mean() > 0.999
+    along = o + np.random.default_rng(0).random((len(p), 1)) * 0.99 * (p - o)
+    assert (~world.occupancy(along, t)).mean() > 0.999
+    # Returns on moving agents are inside their moving boxes, at their own emission time.
+    on_moving = (label >= 0) & (world.agents.speed(np.maximum(label, 0), t) > MOVING_SPEED)
+    assert on_moving.mean() > 0.05
+    assert world.moving(p[on_moving] + 0.01 * u[on_moving], t[on_moving]).mean() > 0.99
+    assert not world.moving(p[label == -2] + 0.01 * u[label == -2], t[label == -2]).any()
+
+
+def test_oracle_matches_brute_force(world, gen):
+    rng = np.random.default_rng(gen.initial_seed())
+    n_agents = len(world.agent_class)
+    a = rng.integers(0, n_agents, 1500)
+    t = rng.uniform(0, world.config.world.duration_s, 3000)
+    ax, ay, _ = world.agents.pose(a, t[:1500])
+    ex, ey, _ = world.ego.pose(np.zeros(1500, np.int64), t[1500:])
+    xy = np.concatenate([np.stack([ax, ay], 1) + rng.normal(scale=1.5, size=(1500, 2)),
+                         np.stack([ex, ey], 1) + rng.uniform(-60, 60, (1500, 2))])
+    xyz = np.column_stack([xy, rng.uniform(-0.3, 6.0, 3000)])
+    got = world.occupancy(xyz, t)
+    s = world.solids
+    want = xyz[:, 2] <= 0
+    for i in range(len(s)):
+        cx, cy, cz, yaw = posed(s, np.full(3000, i), t, world.agents)
+        want |= inside(np.full(3000, s.kind[i]), cx, cy, cz, yaw, np.repeat(s.half[i:i + 1], 3000, 0),
+                       xyz[:, 0], xyz[:, 1], xyz[:, 2])
+    np.testing.assert_array_equal(got, want)
+    assert 0.05 < want.mean() < 0.95
+
+
+@pytest.mark.parametrize("kind", [BOX, CYLINDER, SPHEROID])
+def test_analytic_hits_match_ray_marching(kind, gen):
+    rng = np.random.default_rng(gen.initial_seed())
+    n = 150
+    half = np.column_stack([rng.uniform(0.3, 3, n), rng.uniform(0.3, 3, n), rng.uniform(0.3, 3, n)])
+    if kind != BOX:
+        half[:, 1] = half[:, 0]
+    cx, cy, cz, yaw = rng.uniform(5, 15, n), rng.uniform(-3, 3, n), half[:, 2] + rng.uniform(0, 2, n), rng.uniform(-3, 3, n)
+    az = np.arctan2(cy, cx) + rng.normal(scale=0.2, size=n)
+    ux, uy = np.cos(az), np.sin(az)
+    tau = rng.uniform(-0.3, 0.3, n)
+    zs = 1.6
+    kinds = np.full(n, kind)
+    d_in, d_out, b, chord = planar_hits(kinds, cx, cy, yaw, half, np.zeros(n), np.zeros(n), ux, uy)
+    if kind == SPHEROID:
+        ok = d_out >= d_in
+        d = np.full(n, np.inf)
+        kappa = half[ok, 2] * chord[ok] / half[ok, 0]
+        d[ok] = spheroid_beam_hits(b[ok], chord[ok], kappa, cz[ok], zs, tau[ok])
+    else:
+        d = prism_beam_hits(d_in, d_out, cz - half[:, 2], cz + half[:, 2], zs, tau)
+    step = np.linspace(0, 25, 12501)[None]  # 2 mm ray marching
+    x, y, z = ux[:, None] * step, uy[:, None] * step, zs + tau[:, None] * step
+    rep = lambda v: np.repeat(v[:, None], step.shape[1], 1).ravel()  # noqa: E731
+    occ = inside(rep(kinds), rep(cx), rep(cy), rep(cz), rep(yaw), np.repeat(half, step.shape[1], 0),
+                 x.ravel(), y.ravel(), z.ravel()).reshape(n, -1)
+    marched = np.where(occ.any(1), step[0][np.argmax(occ, 1)], np.inf)
+    hit = np.isfinite(marched)
+    assert 0.2 < hit.mean() < 0.95
+    assert (np.isfinite(d) != hit).sum() <= 1  # a grazing ray may slip between 2 mm steps
+    both = hit & np.isfinite(d)
+    np.testing.assert_allclose(d[both], marched[both], atol=2.5e-3)
+
+
+def test_scenes_are_busy():
+    stats = [scene_statistics(seed, SyntheticConfig(), every_s=5.0) for seed in (11, 12, 13)]
+    assert np.mean([s["moving_agents_50m"] for s in stats]) >= 20
+    assert np.mean([s["moving_classes_50m"] for s in stats]) >= 4
+    assert np.mean([s["moving_return_fraction_50m"] for s in stats]) >= 0.05
+    assert 95_000 < np.mean([s["points"] for s in stats]) < 125_000
+
+
+def test_dataset_oracle_in_the_window_frame():
+    ds = SyntheticDataset(SyntheticConfig.preset("small"))
+    i = len(ds) // 2
+    s = ds[i]
+    q, lab = pseudo_labels(s, 3000, 3000, seed=1)
+    occ = ds.occupancy(i, q[0])
+    assert occ.dtype == torch.bool and occ.shape == (6000,)
+    assert (~occ[~lab[0]]).float().mean() > 0.99  # negatives: free space before returns
+    assert occ[lab[0]].float().mean() > 0.75  # positives: within 0.1 m behind (noisy) returns
+    # The oracle answers in the window's frame: returns of the current sweep pushed inward are occupied.
+    cur = s["rays_sweep"] == 0
+    o, p, t = s["rays_origin"][cur], s["rays_point"][cur], s["rays_time"][cur]
+    u = (p - o) / (p - o).norm(dim=1, keepdim=True)
+    assert ds.occupancy(i, torch.cat([p + 0.05 * u, t[:, None]], 1)).float().mean() > 0.9
+    assert ds.moving_mask(i, torch.cat([p + 0.05 * u, t[:, None]], 1)).float().mean() > 0.03
+    with pytest.raises(ValueError, match="'queries' must be"):
+        ds.occupancy(i, q[0, :, :3])
+    with pytest.raises(ValueError, match="must be finite"):
+        ds.occupancy(i, torch.full((2, 4), float("nan")))
