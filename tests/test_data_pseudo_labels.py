@@ -3,7 +3,6 @@ negatives between origin and return, per-sample seeds in a batch, balanced and u
 
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
@@ -68,10 +67,10 @@ def test_unbalanced_labels_follow_the_segments(sample):
     q, lab = pseudo_labels(sample, 5000, 5000, seed=4, mode="unbalanced")
     q_op, lab_op, ray = uno_ext.sample_ray_queries(*ray_args(sample), 5000, 5000, DELTA, 4, "unbalanced")
     assert torch.equal(lab[0], lab_op)
-    past, _, length = along_ray(sample, q_op, ray)
+    past, _, _ = along_ray(sample, q_op, ray)
     assert torch.equal(lab_op, past > 0)
     # Occupied length is tiny next to free length: few positives, in proportion.
-    fut = sample["rays_pos_mask"]
-    expected = DELTA * fut.sum() / (DELTA * fut.sum() + length.new_tensor(
-        (sample["rays_point"] - sample["rays_origin"]).double().norm(dim=1).sum()))
+    n_future = float(sample["rays_pos_mask"].sum())
+    free = float((sample["rays_point"] - sample["rays_origin"]).double().norm(dim=1).sum())
+    expected = DELTA * n_future / (DELTA * n_future + free)
     assert abs(float(lab.float().mean()) - float(expected)) < 0.01

@@ -15,6 +15,7 @@ from typing import Optional
 
 import numpy as np
 
+from .files import read_float32_records
 from .log import Log, PoseTrajectory, make_sweep
 from .transforms import se3_inverse
 from .windows import WindowConfig, WindowDataset
@@ -24,14 +25,7 @@ SCAN_PERIOD_S = 0.1
 
 def read_velodyne_bin(path: Path) -> np.ndarray:
     """float32 [N, 4] (x, y, z, reflectance) of a KITTI .bin scan."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: file not found")
-    raw = np.fromfile(path, dtype=np.float32)
-    if raw.size % 4:
-        raise ValueError(f"{path}: truncated scan ({path.stat().st_size} bytes is not a multiple "
-                         "of 16)")
-    return raw.reshape(-1, 4)
+    return read_float32_records(path, 4, "scan")
 
 
 def _read_rows(path: Path, width: int) -> np.ndarray:

@@ -14,6 +14,7 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
+from .files import read_float32_records
 from .log import Boxes, Log, PoseTrajectory, make_sweep
 from .transforms import quat_to_matrix, se3, se3_inverse, transform_points, yaw_of
 from .windows import WindowConfig, WindowDataset
@@ -38,14 +39,7 @@ def read_table(path: Path) -> List[Dict]:
 
 def read_pcd_bin(path: Path) -> np.ndarray:
     """float32 [N, 5] (x, y, z, intensity, ring) of a nuScenes LiDAR .pcd.bin file."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: file not found")
-    raw = np.fromfile(path, dtype=np.float32)
-    if raw.size % 5:
-        raise ValueError(f"{path}: truncated point file ({path.stat().st_size} bytes is not a "
-                         "multiple of 20)")
-    return raw.reshape(-1, 5)
+    return read_float32_records(path, 5, "point file")
 
 
 def _pose_matrix(rec: Dict) -> np.ndarray:
