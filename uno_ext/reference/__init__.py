@@ -2,7 +2,7 @@
 against)."""
 
 from .gather import deformable_gather  # noqa: F401
-from .raycast import grid_raycast, grid_raycast_first_hit, grid_raycast_visibility  # noqa: F401
+from .raycast import grid_raycast_first_hit, grid_raycast_visibility  # noqa: F401
 from .render import render_depth  # noqa: F401
 from .sampler import sample_ray_queries  # noqa: F401
 from .voxelize import voxelize_scatter  # noqa: F401
