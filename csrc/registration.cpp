@@ -23,11 +23,12 @@ TORCH_LIBRARY(uno, m) {
 
   // deformable_gather: bilinear samples of a channels-last map [B, H, W, C] at loc [B, Q, K, 2]
   // (pixel units, centres at integer + 0.5, zeros outside), weighted by weight [B, Q, K] and
-  // summed over K -> [B, Q, C].
+  // summed over K -> [B, Q, C]. The backward computes only the gradients output_mask asks for
+  // (value, loc, weight); the others come back empty.
   m.def("deformable_gather(Tensor value, Tensor loc, Tensor? weight) -> Tensor");
   m.def(
-      "deformable_gather_backward(Tensor grad_out, Tensor value, Tensor loc, Tensor? weight) "
-      "-> (Tensor grad_value, Tensor grad_loc, Tensor grad_weight)");
+      "deformable_gather_backward(Tensor grad_out, Tensor value, Tensor loc, Tensor? weight, "
+      "bool[3] output_mask) -> (Tensor grad_value, Tensor grad_loc, Tensor grad_weight)");
 
   // render_depth: reductions of occ [R, S] along rays, sample i at depth step * i.
   // mode "threshold" -> [R] (no gradient), "expected" -> [R], "free_space" -> [R, S].

@@ -28,5 +28,6 @@ if _C.torch_version != torch.__version__.split("+")[0]:
 
 from . import reference  # noqa: E402
 from ._build_info import build_info  # noqa: E402
+from .gather import deformable_gather  # noqa: E402
 
-__all__ = ["build_info", "reference", "__version__"]
+__all__ = ["build_info", "deformable_gather", "reference", "__version__"]

@@ -1,2 +1,3 @@
 """Readable, vectorized pure-PyTorch references of every uno op (what tests and benchmarks compare
 against)."""
+from .gather import deformable_gather  # noqa: F401

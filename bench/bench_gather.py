@@ -1,0 +1,113 @@
+"""Benchmark of uno::deformable_gather against the same computation through F.grid_sample.
+
+Paper-scale shapes: the implicit decoder's gather (1.8M queries x 128 channels from the 320 x 400
+map Z, K = 1, float32 and bfloat16) and multi-scale deformable attention (3 levels 320 x 400,
+160 x 200, 80 x 100; 8 heads of 16 channels as [B * heads, H_l, W_l, 16]; 4 points per level;
+queries = every pixel of the three levels; one weighted call per level, summed). ``--scale``
+multiplies the query counts. Bytes are the least the op must move: value, loc, weight read and
+out written (forward), plus grad_out, value, loc, weight read and grad_value, grad_loc,
+grad_weight written (backward).
+
+    python bench/bench_gather.py [--device cpu|cuda] [--threads N] [--scale S] [--markdown]
+"""
+
+import pathlib
+import sys
+
+import torch
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+
+import uno_ext  # noqa: E402
+from common import Table, copy_bandwidth, describe, parse_args, timeit  # noqa: E402
+from test_gather import assert_all_close, grid_sample_gather, make_inputs, output_and_grads  # noqa: E402
+
+DECODER_QUERIES = 1_800_000
+DECODER_MAP = (320, 400, 128)
+MSDA_LEVELS = ((320, 400), (160, 200), (80, 100))
+MSDA_HEADS, MSDA_HEAD_CHANNELS, MSDA_POINTS = 8, 16, 4
+CHECKED_QUERIES = 20_000
+
+
+def decoder_case(dtype, scale, device, gen):
+    H, W, C = DECODER_MAP
+    Q = max(1, int(DECODER_QUERIES * scale))
+    levels = [make_inputs(1, H, W, C, Q, 1, dtype=dtype, weighted=False, margin=0.0,
+                          device=device, gen=gen)]
+    return f"{Q / 1e6:.2g}M q x {C} ch, {H}x{W}, K=1, {str(dtype)[6:]}", levels
+
+
+def msda_case(scale, device, gen):
+    Q = max(1, int(sum(h * w for h, w in MSDA_LEVELS) * scale))
+    levels = [make_inputs(MSDA_HEADS, h, w, MSDA_HEAD_CHANNELS, Q, MSDA_POINTS, weighted=True,
+                          margin=0.0, device=device, gen=gen) for h, w in MSDA_LEVELS]
+    return (f"MSDA {Q / 1e3:.0f}k q, 3 levels, {MSDA_HEADS} heads x {MSDA_HEAD_CHANNELS} ch, "
+            f"{MSDA_POINTS} pts, float32"), levels
+
+
+def check(levels):
+    """Ours against uno_ext.reference on the first queries of each level."""
+    for value, loc, weight in levels:
+        q = min(CHECKED_QUERIES, loc.shape[1])
+        loc, weight = loc[:, :q].contiguous(), None if weight is None else weight[:, :q].contiguous()
+        grad = torch.randn(value.shape[0], q, value.shape[3], device=value.device).to(value.dtype)
+        ours = output_and_grads(uno_ext.deformable_gather, value, loc, weight, grad)
+        expected = output_and_grads(uno_ext.reference.deformable_gather, value, loc, weight, grad)
+        assert_all_close(ours, expected, value.dtype)
+
+
+def bytes_moved(levels, backward):
+    total = 0
+    for value, loc, weight in levels:
+        v, l = value.numel() * value.element_size(), loc.numel() * loc.element_size()
+        w = 0 if weight is None else weight.numel() * weight.element_size()
+        out = value.shape[0] * loc.shape[1] * value.shape[3] * value.element_size()
+        total += v + l + w + out
+        if backward:
+            total += out + (v + l + w) * 2
+    return total
+
+
+def forward_of(fn, levels):
+    return lambda: sum(fn(*level) for level in levels)
+
+
+def forward_backward_of(fn, levels):
+    leaves = [t.requires_grad_() for level in levels for t in level if t is not None]
+    value, loc = levels[0][0], levels[0][1]
+    grad = torch.randn(value.shape[0], loc.shape[1], value.shape[3], device=value.device)
+    grad = grad.to(value.dtype)
+
+    def run():
+        out = sum(fn(*level) for level in levels)
+        return torch.autograd.grad(out, leaves, grad)
+
+    return run
+
+
+def main():
+    args = parse_args(__doc__)
+    device = torch.device(args.device)
+    gen = torch.Generator().manual_seed(0)
+    cuda = device.type == "cuda"
+    table = Table(copy_bandwidth(device) if cuda else None)
+    # The reference takes seconds per call on the CPU: time it once there.
+    ref_repeats, ref_warmup = (args.repeats, 1) if cuda else (1, 0)
+    cases = [decoder_case(torch.float32, args.scale, device, gen),
+             decoder_case(torch.bfloat16, args.scale, device, gen),
+             msda_case(args.scale, device, gen)]
+    for size, levels in cases:
+        check(levels)
+        for label, make, backward in (("fwd", forward_of, False),
+                                      ("fwd+bwd", forward_backward_of, True)):
+            ours = timeit(make(uno_ext.deformable_gather, levels), device, args.repeats)
+            ref = timeit(make(grid_sample_gather, levels), device, ref_repeats, ref_warmup)
+            table.add(f"deformable_gather {label}", size, ours, ref, bytes_moved(levels, backward),
+                      note="vs F.grid_sample")
+    print(f"deformable_gather on {describe(device)}, torch {torch.__version__}")
+    table.print(args.markdown)
+
+
+if __name__ == "__main__":
+    main()
