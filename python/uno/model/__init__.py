@@ -1,1 +1,6 @@
-"""uno.model"""
+"""The UnO model: LiDAR encoder to a BEV map Z and the implicit 4D occupancy decoder (paper appendix)."""
+
+from .config import ModelConfig
+from .uno import UnO, parameter_counts
+
+__all__ = ["ModelConfig", "UnO", "parameter_counts"]

@@ -1,0 +1,60 @@
+"""The implicit occupancy decoder of the paper's appendix (after ImplicitO, Agro et al. 2023): offset
+prediction, feature aggregation at q and q + dq, and three ConvONet-style residual blocks -> one logit."""
+
+import torch
+from torch import nn
+
+from . import ops
+from .config import ModelConfig
+
+
+class ResidualFC(nn.Module):
+    """ConvONet's fully connected residual layer: x + fc2(relu(fc1(relu(x)))). x [..., width] -> same."""
+
+    def __init__(self, width: int, hidden: int):
+        super().__init__()
+        self.fc1 = nn.Linear(width, hidden)
+        self.fc2 = nn.Linear(hidden, width)
+        # As ConvONet: each layer starts as the identity.
+        nn.init.zeros_(self.fc2.weight)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.fc2(torch.relu(self.fc1(torch.relu(x))))
+
+
+class ImplicitDecoder(nn.Module):
+    """Z [B, rows, cols, F] (channels-last) and queries [B, Q, 4] (x, y, z metres, t seconds) -> occupancy
+    logits [B, Q]."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        f, hidden, width = cfg.features, cfg.decoder_hidden, cfg.decoder_width
+        # Offset prediction: dq in cells of Z.
+        self.offset_feature = nn.Linear(f, hidden)
+        self.offset_query = nn.Linear(4, hidden)
+        self.offset_residual = ResidualFC(hidden, hidden)
+        self.offset = nn.Linear(hidden, 2)
+        # The paper's initialisation: small enough that q + dq stays near q, large enough not to get stuck.
+        nn.init.normal_(self.offset.weight, std=cfg.offset_init_std)
+        nn.init.zeros_(self.offset.bias)
+        # Occupancy prediction from the 2F aggregated features.
+        self.query_in = nn.Linear(4, width)
+        self.feature_in = nn.ModuleList(nn.Linear(2 * f, width) for _ in range(cfg.decoder_blocks))
+        self.blocks = nn.ModuleList(ResidualFC(width, hidden) for _ in range(cfg.decoder_blocks))
+        self.logit = nn.Linear(width, 1)
+
+    def forward(self, z: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
+        lower = torch.tensor([self.cfg.x_range[0], self.cfg.y_range[0]], device=queries.device,
+                             dtype=queries.dtype)
+        loc = (queries[..., :2] - lower) / self.cfg.z_cell                 # [B, Q, 2] pixel units of Z
+        q = self.cfg.normalise(queries)
+        z_q = ops.gather(z, loc[:, :, None])                                # [B, Q, F]
+        h = self.offset_residual(self.offset_feature(z_q) + self.offset_query(q))
+        dq = self.offset(torch.relu(h))  # bf16 under autocast; loc + dq stays in the queries' dtype
+        z_r = ops.gather(z, (loc + dq)[:, :, None])
+        z_f = torch.cat([z_q, z_r], dim=-1)                                 # [B, Q, 2F]
+        net = self.query_in(q)
+        for feature_in, block in zip(self.feature_in, self.blocks):
+            net = block(net + feature_in(z_f))
+        return self.logit(torch.relu(net)).squeeze(-1)

@@ -1,0 +1,29 @@
+"""The two native ops the model uses, under names that say what the model does with them."""
+
+from typing import Optional
+
+import torch
+
+import uno_ext
+
+from .config import ModelConfig
+
+
+def scatter_to_bev(xy: torch.Tensor, feats: torch.Tensor, batch: torch.Tensor, batch_size: int,
+                   cfg: ModelConfig) -> torch.Tensor:
+    """Sums point features into the BEV grid of ``cfg``.
+
+    xy [P, 2] metres, feats [P, C], batch [P] int64 -> grid [B, ny, nx, C] (channels-last, in the
+    features' dtype with float32 accumulation). Points outside the ROI are dropped.
+    """
+    rows, cols = cfg.grid_shape
+    grid, _, _ = uno_ext.voxelize_scatter(
+        xy, feats, batch, [cfg.x_range[0], cfg.y_range[0]], [cfg.voxel_size, cfg.voxel_size],
+        [cols, rows], batch_size)
+    return grid
+
+
+def gather(value: torch.Tensor, loc: torch.Tensor, weight: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """Bilinear samples of value [B, H, W, C] at loc [B, Q, K, 2] (pixel units, x = column, y = row,
+    centres at i + 0.5, zeros outside), weighted by weight [B, Q, K] and summed over K -> [B, Q, C]."""
+    return uno_ext.deformable_gather(value, loc, weight)
