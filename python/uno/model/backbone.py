@@ -22,6 +22,10 @@ class SqueezeExcitation(nn.Module):
         hidden = max(channels // reduction, 1)
         self.gate = nn.Sequential(
             nn.Linear(channels, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, channels), nn.Sigmoid())
+        # The pooled input follows a batch norm, so it is centred near zero: random negative biases could
+        # silence every hidden unit (no gradient ever again); zero biases keep each unit live on about
+        # half of the samples.
+        nn.init.zeros_(self.gate[0].bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return x * self.gate(x.mean(dim=(2, 3)))[:, :, None, None].to(x.dtype)

@@ -133,7 +133,7 @@ PRESETS = {
     # 0.3125 m -> 128 x 128 cells, Z of 32 x 32 x 32.
     "small": ModelConfig(
         x_range=(-16.0, 24.0), y_range=(-20.0, 20.0), z_range=(-3.0, 5.0), voxel_size=0.3125,
-        features=32, point_mlp_widths=(16, 32), dynamic_kernels=2, se_reduction=8, dropout=0.0,
+        features=32, point_mlp_widths=(16, 32), dynamic_kernels=2, se_reduction=4, dropout=0.0,
         msda_layers=1, msda_heads=4, msda_points=4, msda_ffn=64, decoder_width=32,
     ),
 }

@@ -44,10 +44,14 @@ class ImplicitDecoder(nn.Module):
         self.blocks = nn.ModuleList(ResidualFC(width, hidden) for _ in range(cfg.decoder_blocks))
         self.logit = nn.Linear(width, 1)
 
-    def forward(self, z: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
+    def locate(self, queries: torch.Tensor) -> torch.Tensor:
+        """Queries [B, Q, 4] in metres -> their (x, y) in pixel units of Z [B, Q, 2] (column, row)."""
         lower = torch.tensor([self.cfg.x_range[0], self.cfg.y_range[0]], device=queries.device,
                              dtype=queries.dtype)
-        loc = (queries[..., :2] - lower) / self.cfg.z_cell                 # [B, Q, 2] pixel units of Z
+        return (queries[..., :2] - lower) / self.cfg.z_cell
+
+    def forward(self, z: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
+        loc = self.locate(queries)
         q = self.cfg.normalise(queries)
         z_q = ops.gather(z, loc[:, :, None])                                # [B, Q, F]
         h = self.offset_residual(self.offset_feature(z_q) + self.offset_query(q))

@@ -18,7 +18,7 @@ def scatter_to_bev(xy: torch.Tensor, feats: torch.Tensor, batch: torch.Tensor, b
     """
     rows, cols = cfg.grid_shape
     grid, _, _ = uno_ext.voxelize_scatter(
-        xy, feats, batch, [cfg.x_range[0], cfg.y_range[0]], [cfg.voxel_size, cfg.voxel_size],
+        xy.contiguous(), feats, batch, [cfg.x_range[0], cfg.y_range[0]], [cfg.voxel_size, cfg.voxel_size],
         [cols, rows], batch_size)
     return grid
 
