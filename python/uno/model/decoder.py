@@ -15,8 +15,9 @@ class ResidualFC(nn.Module):
         super().__init__()
         self.fc1 = nn.Linear(width, hidden)
         self.fc2 = nn.Linear(hidden, width)
-        # As ConvONet: each layer starts as the identity.
+        # Each layer starts as the identity (ConvONet zeroes this weight; the bias too here).
         nn.init.zeros_(self.fc2.weight)
+        nn.init.zeros_(self.fc2.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return x + self.fc2(torch.relu(self.fc1(torch.relu(x))))
