@@ -76,6 +76,10 @@ def test_config_rejects_bad_values():
         ModelConfig.preset("small", msda_heads=5)
     with pytest.raises(ValueError, match="'y_range'"):
         ModelConfig.preset("small", y_range=(20.0, -20.0))
+    with pytest.raises(ValueError, match="'features'"):
+        ModelConfig.preset("small", features=30, msda_heads=2)
+    with pytest.raises(ValueError, match="'dynamic_kernels'"):
+        ModelConfig.preset("small", dynamic_kernels=0)
     with pytest.raises(ValueError, match="'dropout'"):
         ModelConfig.preset("small", dropout=1.0)
 

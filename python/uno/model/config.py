@@ -63,6 +63,8 @@ class ModelConfig:
             _fail("point_mlp_widths", f"must be positive, got {self.point_mlp_widths}")
         if not 0.0 <= self.dropout < 1.0:
             _fail("dropout", f"must be in [0, 1), got {self.dropout}")
+        if self.features % 4:  # the sinusoidal position embedding splits F into four parts
+            _fail("features", f"must be a multiple of 4, got {self.features}")
         if self.features % self.msda_heads:
             _fail("msda_heads", f"must divide features ({self.features}), got {self.msda_heads}")
         for name, (lo, hi) in (("x_range", self.x_range), ("y_range", self.y_range)):
