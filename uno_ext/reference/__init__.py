@@ -1,3 +1,4 @@
 """Readable, vectorized pure-PyTorch references of every uno op (what tests and benchmarks compare
 against)."""
+from .gather import deformable_gather  # noqa: F401
 from .voxelize import voxelize_scatter  # noqa: F401
