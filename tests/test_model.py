@@ -103,8 +103,9 @@ def test_paper_shapes_on_meta():
     cfg = ModelConfig.preset("paper")
     with torch.device("meta"):
         model = UnO(cfg)
-        points = torch.empty(300_000, 4)
-        points_batch = torch.empty(300_000, dtype=torch.int64)
+        # No points: voxelize_scatter's wrapper checks batch values, which meta tensors lack.
+        points = torch.empty(0, 4)
+        points_batch = torch.empty(0, dtype=torch.int64)
         z = model.encode(points, points_batch, 1)
         logits = model.decode(z, torch.empty(1, 1_800_000, 4))
     assert z.shape == (1, 320, 400, 128) and z.is_contiguous()

@@ -76,7 +76,7 @@ class MultiScaleDeformableAttention(nn.Module):
             loc = (ref * scale)[None, :, None, None, :] + offsets[:, :, :, level]  # [B, Q, h, P, 2]
             loc = loc.permute(0, 2, 1, 3, 4).reshape(b * h, q, p, 2)
             weight = weights[:, :, :, level].permute(0, 2, 1, 3).reshape(b * h, q, p)
-            out = out + ops.gather(level_value, loc, weight.to(level_value.dtype))
+            out = out + ops.gather(level_value, loc, weight.to(loc.dtype))
             start += rows * cols
         out = out.view(b, h, q, d).permute(0, 2, 1, 3).reshape(b, q, c)
         return self.out_proj(out)

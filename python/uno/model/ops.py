@@ -25,5 +25,8 @@ def scatter_to_bev(xy: torch.Tensor, feats: torch.Tensor, batch: torch.Tensor, b
 
 def gather(value: torch.Tensor, loc: torch.Tensor, weight: Optional[torch.Tensor] = None) -> torch.Tensor:
     """Bilinear samples of value [B, H, W, C] at loc [B, Q, K, 2] (pixel units, x = column, y = row,
-    centres at i + 0.5, zeros outside), weighted by weight [B, Q, K] and summed over K -> [B, Q, C]."""
-    return uno_ext.deformable_gather(value, loc, weight)
+    centres at i + 0.5, zeros outside; float32 or float64), weighted by weight [B, Q, K] (loc's dtype)
+    and summed over K -> [B, Q, C] in value's dtype."""
+    # The op reads dense rows; .contiguous() is free for tensors that already are.
+    return uno_ext.deformable_gather(value.contiguous(), loc.contiguous(),
+                                     None if weight is None else weight.contiguous())

@@ -60,7 +60,7 @@ class UnO(nn.Module):
         _checks.tensor(op, "queries", queries, dim=3, dtypes=_checks.FLOATS, sizes=(z.shape[0], None, 4))
         _checks.same_device(op, "queries", queries, "z", z)
         _finite(op, "queries", queries)
-        return self.decoder(z.contiguous(), queries)
+        return self.decoder(z, queries)
 
     def forward(self, points: torch.Tensor, points_batch: torch.Tensor, batch_size: int,
                 queries: torch.Tensor) -> torch.Tensor:
