@@ -56,7 +56,7 @@ def main() -> None:
         t_ours = timeit(lambda: ours(*op_args), args.device, args.repeats)
         t_ref = timeit(lambda: ref(*op_args), args.device, repeats=1, warmup=0)
         note = f"ours {n_rays / t_ours / 1e6:.2f} Mrays/s, reference {n_rays / t_ref / 1e6:.3f} Mrays/s"
-        table.add(name, size, t_ours, t_ref, moved_bytes(x, out_bytes), note)
+        table.add(name, size, t_ours, t_ref, moved_bytes(x, out_bytes) if on_cuda else None, note)
         if on_cuda:
             cpu_args = tuple(a.cpu() if isinstance(a, torch.Tensor) else a for a in op_args)
             t_cpu = timeit(lambda: ours(*cpu_args), "cpu", args.repeats)
