@@ -93,8 +93,10 @@ target_compile_definitions(uno_kernels PUBLIC
   _GLIBCXX_USE_CXX11_ABI=${UNO_CXX11_ABI}
   UNO_TORCH_VERSION="${UNO_TORCH_VERSION}"
   $<$<BOOL:${_uno_cuda}>:UNO_WITH_CUDA=1>)
+# torch >= 2.13 headers use C++20 bit-field initializers that GCC accepts in C++17 with a warning.
+target_compile_options(uno_kernels PUBLIC $<$<COMPILE_LANGUAGE:CXX>:-Wno-c++20-extensions>)
 target_compile_options(uno_kernels PRIVATE
-  $<$<COMPILE_LANGUAGE:CXX>:-fopenmp -O3 -Wall -Wno-unused-function -Wno-c++20-extensions>
+  $<$<COMPILE_LANGUAGE:CXX>:-fopenmp -O3 -Wall -Wno-unused-function>
   $<$<COMPILE_LANGUAGE:CUDA>:-O3 --expt-relaxed-constexpr --use_fast_math -lineinfo>)
 set(UNO_LINK_LIBS ${UNO_TORCH_CPU} ${UNO_C10})
 if(UNO_TORCH_GOMP)
