@@ -15,7 +15,7 @@ namespace sampler {
 namespace {
 
 constexpr int kScanThreads = 256;     // a block walks its chunk of kChunk rays 256 at a time
-constexpr int kOffsetThreads = 1024;  // the one block that scans the chunk totals
+constexpr int kOffsetThreads = 512;  // the one block that scans the chunk totals
 constexpr int kSampleThreads = 256;
 static_assert(kChunk % kScanThreads == 0, "a chunk is a whole number of block steps");
 
@@ -42,7 +42,9 @@ __global__ void __launch_bounds__(kScanThreads)
   for (int64_t first = b * kChunk; first < end; first += kScanThreads) {
     const int64_t r = first + threadIdx.x;
     const Segments seg = r < end ? ray_segments(in, r, delta) : Segments{0.0, 0.0, 0.0};
-    for (int t = 0; t < tables; ++t) {
+#pragma unroll  // keeps the per-table running sums in registers
+    for (int t = 0; t < 2; ++t) {
+      if (t == tables) break;  // the same for the whole block
       const double w = table_weight(seg, balanced, t);
       const int64_t c = w > 0.0 ? 1 : 0;
       int64_t c_before, c_step;
@@ -66,7 +68,9 @@ __global__ void __launch_bounds__(kScanThreads)
     }
   }
   if (!kWrite && threadIdx.x == 0) {
-    for (int t = 0; t < tables; ++t) {
+#pragma unroll
+    for (int t = 0; t < 2; ++t) {
+      if (t == tables) break;
       count[t * (num_chunks + 1) + b] = run_count[t];
       weight[t * (num_chunks + 1) + b] = run_weight[t];
     }
