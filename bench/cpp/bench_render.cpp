@@ -17,12 +17,12 @@ using BackwardFn = at::Tensor(const at::Tensor&, const at::Tensor&, double, c10:
 // Like tests/test_render.py's render_inputs: mostly free space, one surface bump per ray.
 at::Tensor occupancy(int64_t rays) {
   at::manual_seed(0);
-  const at::Tensor i = at::arange(kSamples, at::kDouble);
-  const at::Tensor surface = at::rand({rays, 1}, at::kDouble) * kSamples;
-  const at::Tensor width = 1 + 4 * at::rand({rays, 1}, at::kDouble);
-  at::Tensor logits = -4 + 1.5 * at::randn({rays, kSamples}, at::kDouble);
-  logits = logits + 10 * at::exp(-at::pow((i - surface) / width, 2));
-  return at::sigmoid(logits).to(at::kFloat);
+  const at::Tensor i = at::arange(kSamples, at::kFloat);
+  const at::Tensor surface = at::rand({rays, 1}) * kSamples;
+  const at::Tensor width = 1 + 4 * at::rand({rays, 1});
+  at::Tensor logits = at::randn({rays, kSamples}).mul_(1.5).sub_(4);
+  logits.add_((i - surface).div_(width).square_().neg_().exp_().mul_(10));
+  return logits.sigmoid_();
 }
 
 void forward(benchmark::State& state, const char* mode) {
