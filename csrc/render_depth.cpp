@@ -8,6 +8,7 @@
 
 #include <algorithm>
 #include <limits>
+#include <string>
 #include <type_traits>
 
 #if defined(__SSE__)
@@ -44,8 +45,9 @@ void check_step(double step, const char* op) {
 }
 
 // Transmittance decays through the subnormal range after a surface, where x86 arithmetic is ~100x
-// slower; flushing subnormals to zero (as the CUDA build's --use_fast_math does for float32) costs
-// under 1e-37 of absolute accuracy. Scoped to one task of a parallel loop.
+// slower; flushing subnormals to zero (as the CUDA build's --use_fast_math does for float32) moves
+// a value by at most the smallest normal number (1.2e-38 in float32). Scoped to one task of a
+// parallel loop, so the caller's floating-point mode is left as it was.
 class FlushSubnormals {
  public:
 #if defined(__SSE__)
