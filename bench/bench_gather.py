@@ -2,8 +2,9 @@
 
 Paper-scale shapes: the implicit decoder's gather (1.8M queries x 128 channels from the 320 x 400
 map Z, K = 1, float32 and bfloat16) and multi-scale deformable attention (3 levels 320 x 400,
-160 x 200, 80 x 100; 8 heads of 16 channels as [B * heads, H_l, W_l, 16]; 4 points per level;
-queries = every pixel of the three levels; one weighted call per level, summed). ``--scale``
+160 x 200, 80 x 100; 8 heads of 16 channels as [B * heads, H_l, W_l, 16]; 4 points per level
+within 2 pixels of each query's reference point; queries = every pixel of the three levels; one
+weighted call per level, summed). ``--scale``
 multiplies the query counts. Bytes are the least the op must move: value, loc, weight read and
 out written (forward), plus grad_out, value, loc, weight read and grad_value, grad_loc,
 grad_weight written (backward).
@@ -38,10 +39,29 @@ def decoder_case(dtype, scale, device, gen):
     return f"{Q / 1e6:.2g}M q x {C} ch, {H}x{W}, K=1, {str(dtype)[6:]}", levels
 
 
+def msda_locations(level, Q, gen):
+    """[B * heads, Q, points, 2] locations on ``level``: each query's reference point (the centre
+    of its pixel, queries running over the pixels of every level in turn) plus offsets uniform in
+    +-2 pixels, as deformable attention samples near its reference point."""
+    centres = []
+    for h, w in MSDA_LEVELS:
+        ys, xs = torch.meshgrid((torch.arange(h) + 0.5) / h, (torch.arange(w) + 0.5) / w,
+                                indexing="ij")
+        centres.append(torch.stack([xs, ys], -1).reshape(-1, 2))
+    reference = torch.cat(centres).repeat(Q // len(torch.cat(centres)) + 1, 1)[:Q]
+    h, w = level
+    offsets = torch.rand(MSDA_HEADS, Q, MSDA_POINTS, 2, generator=gen) * 4 - 2
+    return (reference[None, :, None] * torch.tensor([w, h]) + offsets).contiguous()
+
+
 def msda_case(scale, device, gen):
     Q = max(1, int(sum(h * w for h, w in MSDA_LEVELS) * scale))
-    levels = [make_inputs(MSDA_HEADS, h, w, MSDA_HEAD_CHANNELS, Q, MSDA_POINTS, weighted=True,
-                          margin=0.0, device=device, gen=gen) for h, w in MSDA_LEVELS]
+    levels = []
+    for h, w in MSDA_LEVELS:
+        value, _, weight = make_inputs(MSDA_HEADS, h, w, MSDA_HEAD_CHANNELS, Q, MSDA_POINTS,
+                                       weighted=True, gen=gen)
+        loc = msda_locations((h, w), Q, gen)
+        levels.append((value.to(device), loc.to(device), weight.to(device)))
     return (f"MSDA {Q / 1e3:.0f}k q, 3 levels, {MSDA_HEADS} heads x {MSDA_HEAD_CHANNELS} ch, "
             f"{MSDA_POINTS} pts, float32"), levels
 

@@ -50,6 +50,17 @@ inline acc_t dot(const value_t* a, const value_t* b, int64_t n) {
   return sum;
 }
 
+// Work visited in row order reads loc (and grad_out) and writes out at random places: the cache
+// lines of the item kPrefetchAhead items ahead are fetched early, so that the misses overlap.
+constexpr int64_t kPrefetchAhead = 8;
+
+template <int kForWrite>
+inline void prefetch_bytes(const void* p, int64_t bytes) {
+  constexpr int64_t kLine = 64;
+  for (int64_t byte = 0; byte < bytes; byte += kLine)
+    __builtin_prefetch(static_cast<const char*>(p) + byte, kForWrite);
+}
+
 struct Shape {
   int64_t B, H, W, C, Q, K;
   Shape(const at::Tensor& value, const at::Tensor& loc)
@@ -75,6 +86,11 @@ struct BackwardArgs {
   acc_t* grad_value;  // [B, H, W, C] accumulator
   loc_t* grad_loc;
   loc_t* grad_weight;
+
+  void prefetch(int64_t s) const {
+    prefetch_bytes<0>(loc + 2 * s, 2 * sizeof(loc_t));
+    prefetch_bytes<0>(grad_out + s / n.K * n.C, n.C * sizeof(value_t));
+  }
 
   // All gradient work of sample s: scatter into grad_value (when scatter is set) and the sample's
   // grad_loc / grad_weight.
@@ -152,6 +168,11 @@ void forward_kernel(const Shape& n, const value_t* value, const loc_t* loc, cons
     std::vector<acc_t> acc(n.C);
     for (int64_t i = begin; i < end; ++i) {
       const int64_t bq = sorted.order[i], b = bq / n.Q;
+      if (i + kPrefetchAhead < end) {
+        const int64_t ahead = sorted.order[i + kPrefetchAhead];
+        prefetch_bytes<0>(loc + 2 * ahead * n.K, 2 * n.K * sizeof(loc_t));
+        prefetch_bytes<1>(out + ahead * n.C, n.C * sizeof(value_t));
+      }
       std::fill(acc.begin(), acc.end(), acc_t(0));
       for (int64_t k = 0; k < n.K; ++k) {
         const int64_t s = bq * n.K + k;
@@ -189,7 +210,10 @@ void backward_kernel(const BackwardArgs<value_t, loc_t>& a) {
         const int64_t b = t / bands_of_parity, band = 2 * (t % bands_of_parity) + parity;
         const int64_t first = b * rows + band * kRowsPerBand;
         const int64_t last = b * rows + std::min(rows, (band + 1) * kRowsPerBand);
-        for (int64_t i = start[first]; i < start[last]; ++i) a.sample(order[i], true);
+        for (int64_t i = start[first]; i < start[last]; ++i) {
+          if (i + kPrefetchAhead < start[last]) a.prefetch(order[i + kPrefetchAhead]);
+          a.sample(order[i], true);
+        }
       }
     });
   }

@@ -277,9 +277,11 @@ def test_more_than_2_31_elements(device, gen):
     patch = torch.randn(1, corner, corner, C, generator=gen).to(torch.bfloat16)
     value[:, H - corner:, W - corner:] = patch.to(device)
     offset = torch.tensor([W - corner, H - corner], dtype=torch.float32)
-    local = torch.rand(1, Q, 1, 2, generator=gen) * (corner - 0.5) + 1.0  # corners >= 0 in the patch
+    # x, y in [1, corner + 0.5) of the patch: every corner read lies in it or past the map's edge.
+    near_corner = torch.rand(1, Q, 1, 2, generator=gen) * (corner - 0.5) + 1.0 + offset
+    local = near_corner - offset  # exact, so both see the same float32 locations
     grad_out = torch.randn(1, Q, C, generator=gen).to(torch.bfloat16)
-    loc = (local + offset).to(device).requires_grad_()
+    loc = near_corner.to(device).requires_grad_()
     out = uno_ext.deformable_gather(value, loc)
     out.backward(grad_out.to(device))
     expected = output_and_grads(lambda v, l, w: reference.deformable_gather(v, l),
