@@ -1,55 +1,64 @@
 #!/usr/bin/env bash
-# One run on a GPU machine: build the package with CUDA, run the test suite (CPU and CUDA tests),
-# compute-sanitizer (memcheck, racecheck) over the CUDA tests, every benchmark, and the paper-preset
-# training step. Results go to $OUT (default bench/out): results.md (tables), tests.txt,
-# sanitizer.txt, build.txt.
-#   usage: bash bench/gpu_suite.sh [--quick]   (--quick: tests + benchmarks at 1/4 scale, no sanitizer)
+# One run on a GPU machine: build the package with CUDA, run the tests (CPU and CUDA),
+# compute-sanitizer (memcheck, racecheck) over the CUDA tests, every benchmark, and the
+# paper-preset training step. Results go to $OUT (default bench/out): results.md (tables),
+# tests.txt, sanitizer.txt, build.txt.
+#   usage: bash bench/gpu_suite.sh [STAGE ...]   stages: build tests sanitizer bench train (default: all)
+#   TESTS="tests/test_gather.py ..." narrows the test stage.
 set -uo pipefail
 REPO=$(cd "$(dirname "$0")/.." && pwd)
 OUT=${OUT:-$REPO/bench/out}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
-QUICK=${1:-}
-SCALE=1.0; [ "$QUICK" = "--quick" ] && SCALE=0.25
+STAGES=${*:-build tests sanitizer bench train}
 RES="$OUT/results.md"
+has() { [[ " $STAGES " == *" $1 "* ]]; }
+TEST_PATHS=()
+for t in ${TESTS:-tests}; do TEST_PATHS+=("$REPO/$t"); done
 
 {
-  echo "# GPU suite, $(date -u +%Y-%m-%d)"
-  echo
+  echo "# GPU suite ($STAGES), $(date -u +%Y-%m-%d)"
   echo '```'
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
   python -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda)"
   echo '```'
-} > "$RES"
+} >> "$RES"
 
-echo "== build" | tee "$OUT/build.txt"
-( cd "$REPO" && UNO_WITH_CUDA=ON python -m pip install -v --no-build-isolation --no-deps . ) \
-  >> "$OUT/build.txt" 2>&1 || { echo "build failed"; tail -50 "$OUT/build.txt"; exit 1; }
-tail -3 "$OUT/build.txt"
+if has build; then
+  echo "== build" | tee -a "$OUT/build.txt"
+  ( cd "$REPO" && UNO_WITH_CUDA=ON python -m pip install -v --no-build-isolation --no-deps . ) \
+    >> "$OUT/build.txt" 2>&1 || { echo "build failed"; grep -E "error" "$OUT/build.txt" | head -40; exit 1; }
+fi
 cd /tmp  # import the installed package, not the source tree
-python -c "import uno_ext, json; print(json.dumps(uno_ext.build_info(), indent=1))" | tee -a "$RES"
+python -c "import uno_ext, json; print(json.dumps(uno_ext.build_info()))" | tee -a "$RES"
 
-echo "== tests"
-timeout 900 python -m pytest -q -p no:cacheprovider -rs "$REPO/tests" 2>&1 | tee "$OUT/tests.txt" | tail -30
+if has tests; then
+  echo "== tests"
+  timeout 900 python -m pytest -q -p no:cacheprovider -rs --durations=15 "${TEST_PATHS[@]}" 2>&1 \
+    | tee "$OUT/tests.txt" | tail -40
+fi
 
-if [ "$QUICK" != "--quick" ] && command -v compute-sanitizer >/dev/null; then
-  echo "== compute-sanitizer" | tee "$OUT/sanitizer.txt"
+if has sanitizer && command -v compute-sanitizer >/dev/null; then
+  echo "== compute-sanitizer" | tee -a "$OUT/sanitizer.txt"
   for tool in memcheck racecheck; do
     echo "-- $tool" | tee -a "$OUT/sanitizer.txt"
     timeout 600 compute-sanitizer --tool "$tool" --error-exitcode 99 \
-      python -m pytest -q -p no:cacheprovider -x -k "cuda and not large and not compile" \
-      "$REPO/tests" >> "$OUT/sanitizer.txt" 2>&1
+      python -m pytest -q -p no:cacheprovider -k "cuda and not large and not 2_31 and not compile" \
+      "${TEST_PATHS[@]}" >> "$OUT/sanitizer.txt" 2>&1
     echo "$tool exit code $?" | tee -a "$OUT/sanitizer.txt"
-    grep -E "ERROR SUMMARY|RACECHECK SUMMARY" "$OUT/sanitizer.txt" | tail -2
+    grep -E "ERROR SUMMARY|RACECHECK SUMMARY|passed|failed" "$OUT/sanitizer.txt" | tail -3
   done
 fi
 
-echo "== benchmarks"
-for b in "$REPO"/bench/bench_*.py; do
-  echo "" >> "$RES"; echo "## $(basename "$b")" >> "$RES"
-  timeout 300 python "$b" --device cuda --scale "$SCALE" --markdown 2>&1 | tee -a "$RES"
-done
-if [ -f "$REPO/bench/gpu_train_step.py" ]; then
+if has bench; then
+  echo "== benchmarks"
+  for b in "$REPO"/bench/bench_*.py; do
+    echo "" >> "$RES"; echo "## $(basename "$b")" >> "$RES"
+    timeout 300 python "$b" --device cuda --markdown 2>&1 | tee -a "$RES"
+  done
+fi
+
+if has train; then
   echo "" >> "$RES"; echo "## gpu_train_step.py" >> "$RES"
   timeout 300 python "$REPO/bench/gpu_train_step.py" 2>&1 | tee -a "$RES"
 fi
