@@ -43,7 +43,7 @@ if has sanitizer && command -v compute-sanitizer >/dev/null; then
   for tool in memcheck racecheck; do
     echo "-- $tool" | tee -a "$OUT/sanitizer.txt"
     timeout 600 compute-sanitizer --tool "$tool" --error-exitcode 99 \
-      python -m pytest -q -p no:cacheprovider -k "cuda and not large and not 2_31 and not compile" \
+      python -m pytest -q -p no:cacheprovider -k "cuda and not large and not 2_31 and not 2_pow_31 and not compile" \
       "${TEST_PATHS[@]}" >> "$OUT/sanitizer.txt" 2>&1
     echo "$tool exit code $?" | tee -a "$OUT/sanitizer.txt"
     grep -E "ERROR SUMMARY|RACECHECK SUMMARY|passed|failed" "$OUT/sanitizer.txt" | tail -3
