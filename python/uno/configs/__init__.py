@@ -1,0 +1,1 @@
+"""Training configs shipped with uno (``paper.yaml``, ``small.yaml``); load them with ``uno.train.load_config``."""
