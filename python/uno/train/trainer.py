@@ -127,6 +127,8 @@ class Trainer:
                         writer.add_scalar(f"train/{name}", value, step)
                     bar.set_postfix(loss=f"{scalars['loss']:.4f}")
             if self.step % run.checkpoint_every == 0 or self.step == end:
+                if writer is not None:
+                    writer.flush()  # the logs of every checkpointed step survive a crash
                 self.save(self.checkpoint_path)
         bar.close()
         if writer is not None:

@@ -1,0 +1,61 @@
+"""DDP on CPU (gloo): two processes with one window each train exactly like one process with two,
+and only rank 0 writes logs and checkpoints.
+"""
+
+import os
+import socket
+
+import torch
+import torch.multiprocessing as mp
+
+from uno.train import init_distributed, load_checkpoint, shutdown_distributed
+from uno.train import trainer as trainer_module
+
+from _train_standin import make_trainer, tiny_config
+
+STEPS = 6
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _rank_main(rank, world_size, port, out_dir):
+    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world_size), LOCAL_RANK=str(rank),
+                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    info = init_distributed("cpu")
+    if not info.is_main:
+        def refuse(*args, **kwargs):
+            raise AssertionError(f"rank {rank} tried to write")
+        trainer_module.save_checkpoint = refuse
+        trainer_module.SummaryWriter = refuse
+    cfg = tiny_config(out_dir, STEPS, "data.batch_size=1")
+    make_trainer(cfg, dist_info=info, dropout=0.0).fit()
+    shutdown_distributed(info)
+
+
+def test_two_gloo_processes_equal_one_process_with_the_global_batch(tmp_path):
+    single = make_trainer(tiny_config(tmp_path / "single", STEPS, "data.batch_size=2"), dropout=0.0)
+    single_losses = single.fit()
+
+    mp.spawn(_rank_main, args=(2, _free_port(), str(tmp_path / "ddp")), nprocs=2, join=True)
+
+    state = load_checkpoint(tmp_path / "ddp" / "checkpoint.pt")
+    assert state["step"] == STEPS and len(state["rng"]) == 2
+    for name, value in single.model.state_dict().items():
+        torch.testing.assert_close(state["model"][name], value, rtol=1e-5, atol=1e-6, msg=name)
+    # The checkpoint is not the initial model: training moved the parameters.
+    fresh = make_trainer(tiny_config(tmp_path / "fresh", STEPS), dropout=0.0).model.state_dict()
+    assert any(not torch.allclose(fresh[k], v) for k, v in state["model"].items())
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    events = sorted(p.name for p in (tmp_path / "ddp" / "tb").iterdir())
+    assert len(events) == 1, events  # one writer: rank 0's
+    acc = EventAccumulator(str(tmp_path / "ddp" / "tb"))
+    acc.Reload()
+    logged = [e.value for e in acc.Scalars("train/loss")]  # mean over both processes
+    torch.testing.assert_close(torch.tensor(logged), torch.tensor(single_losses), rtol=1e-5, atol=1e-6)
+    assert sorted(p.name for p in (tmp_path / "ddp").iterdir()) == ["checkpoint.pt", "tb"]
