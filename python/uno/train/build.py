@@ -1,0 +1,78 @@
+"""From a :class:`TrainConfig` to the real parts: the UnO model, the dataset of windows, the
+pseudo-labelled batches, and a ready :class:`Trainer`; and back from a checkpoint to a model.
+"""
+
+from pathlib import Path
+from typing import Optional, Union
+
+import torch
+
+from .checkpoint import load_checkpoint
+from .config import DataSection, LossSection, ModelSection, TrainConfig, from_dict
+from .distributed import DistInfo
+from .trainer import Trainer, seed_everything
+
+
+def build_model(section: ModelSection) -> torch.nn.Module:
+    from uno.model import ModelConfig, UnO
+
+    return UnO(ModelConfig.preset(section.preset, **section.overrides))
+
+
+def build_dataset(section: DataSection, seed: int, model_cfg=None) -> torch.utils.data.Dataset:
+    """The dataset of windows named by ``section`` (synthetic logs are generated from ``seed``)."""
+    from uno import data
+
+    if section.dataset == "synthetic":
+        return data.SyntheticDataset(data.SyntheticConfig(seed=seed, **section.options))
+    adapters = {"av2": data.Av2Dataset, "kitti": data.KittiDataset, "nuscenes": data.NuScenesDataset}
+    if not section.root:
+        raise ValueError(f"config key 'data.root' must name the {section.dataset} folder")
+    return adapters[section.dataset](section.root, **section.options)
+
+
+class PseudoLabelBatch:
+    """``make_batch`` for UnO: collates the windows' history points and draws each window's
+    pseudo-labels (``loss.n_pos`` + ``loss.n_neg`` queries from its rays) with its own seed, on the
+    training device.
+    """
+
+    def __init__(self, loss: LossSection):
+        self.loss = loss
+
+    def __call__(self, samples: list, seeds: list, device: torch.device):
+        from uno.data import collate_windows, pseudo_labels
+
+        batch = collate_windows(samples)
+        queries, labels = [], []
+        for sample, seed in zip(samples, seeds):
+            rays = {k: v.to(device, non_blocking=True) for k, v in sample.items() if k.startswith("rays_")}
+            q, y = pseudo_labels(rays, self.loss.n_pos, self.loss.n_neg, delta=self.loss.delta,
+                                 seed=seed, mode=self.loss.mode)
+            queries.append(q.reshape(-1, 4))
+            labels.append(y.reshape(-1))
+        inputs = {"points": batch["points"].to(device, non_blocking=True),
+                  "points_batch": batch["points_batch"].to(device, non_blocking=True),
+                  "batch_size": batch["batch_size"], "queries": torch.stack(queries)}
+        return inputs, torch.stack(labels)
+
+
+def build_trainer(cfg: TrainConfig, dist_info: Optional[DistInfo] = None, resume: bool = False) -> Trainer:
+    seed_everything(cfg.run.seed)  # before the model: its initialisation is part of the run
+    model = build_model(cfg.model)
+    dataset = build_dataset(cfg.data, cfg.run.seed)
+    return Trainer(cfg, model, dataset, PseudoLabelBatch(cfg.loss), dist_info=dist_info, resume=resume)
+
+
+def load_model(checkpoint: Union[str, Path], device: Union[str, torch.device] = "cpu") -> torch.nn.Module:
+    """The trained UnO of a training checkpoint, in eval mode on ``device``.
+
+    Query it with ``torch.sigmoid(model(points, points_batch, batch_size, queries))``: occupancy
+    probabilities at queries [B, Q, 4] (x, y, z metres in the ego frame, t seconds after the newest
+    history sweep) given the history points [P, 4].
+    """
+    state = load_checkpoint(checkpoint)
+    cfg = from_dict(TrainConfig, state["config"], "")
+    model = build_model(cfg.model)
+    model.load_state_dict(state["model"])
+    return model.to(device).eval()
