@@ -216,3 +216,42 @@ def test_resume_with_another_batch_is_refused(checkpoint_file):
     cfg = tiny_config(checkpoint_file.parent, 4, "data.batch_size=3")
     with pytest.raises(CheckpointError, match="data order would not continue"):
         make_trainer(cfg, resume=True)
+
+
+# --- from a config to a model and back ------------------------------------------------------
+
+def test_replace_nested_descends_into_dataclasses():
+    from dataclasses import dataclass, field
+
+    from uno.train.build import replace_nested
+
+    @dataclass
+    class Inner:
+        a: int = 1
+        b: float = 2.0
+
+    @dataclass
+    class Outer:
+        inner: Inner = field(default_factory=Inner)
+        c: str = "x"
+
+    got = replace_nested(Outer(), {"inner": {"b": 5.0}, "c": "y"})
+    assert got == Outer(Inner(1, 5.0), "y")
+    with pytest.raises(ValueError, match="Inner has no field 'z'"):
+        replace_nested(Outer(), {"inner": {"z": 1}})
+
+
+def test_load_model_rebuilds_the_checkpointed_model(tmp_path, gen):
+    from uno.train import build_model, load_model
+
+    cfg = load_config("small", ["model.overrides.features=16", "model.overrides.msda_heads=4"])
+    model = build_model(cfg.model)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.copy_(torch.randn(p.shape, generator=gen))
+    save_checkpoint(tmp_path / "c.pt", {"model": model.state_dict(), "optimizer": {}, "scheduler": {},
+                                        "step": 3, "sampler": {}, "rng": [], "config": cfg.to_dict()})
+    loaded = load_model(tmp_path / "c.pt")
+    assert loaded.cfg.features == 16 and not loaded.training
+    for (name, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
+        assert torch.equal(a, b), name

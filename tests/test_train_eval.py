@@ -93,3 +93,25 @@ def test_evaluate_scores_a_forecaster_above_persistence_on_the_moving_disc():
     assert 0 < model["moving"]["occupied"] < 1
     table = format_results(results)
     assert "persistence" in table and "moving" in table
+
+
+def test_bev_maps_put_rows_along_y_and_columns_along_x(tmp_path):
+    from uno.viz.forecast import bev_queries, forecast_maps, plot_forecast
+
+    roi = ((0.0, 4.0), (-1.0, 1.0))
+    q, (rows, cols) = bev_queries(roi, 0.5, heights=(0.0, 1.0), t=2.0)
+    assert (rows, cols) == (4, 8) and q.shape == (4 * 8 * 2, 4)
+    assert q[0].tolist() == [0.25, -0.75, 0.0, 2.0] and q[1].tolist() == [0.25, -0.75, 1.0, 2.0]
+    assert q[2].tolist() == [0.75, -0.75, 0.0, 2.0]  # next column: x grows
+
+    def oracle(q):  # occupied for x > 3 m at height 1 m only; the map keeps the max over heights
+        return (q[:, 0] > 3.0) & (q[:, 2] == 1.0)
+
+    predicted, truth = forecast_maps(lambda q: torch.full((len(q),), 0.25), oracle, roi, 0.5, (0.0, 1.0),
+                                     (0.0, 1.0))
+    assert predicted.shape == truth.shape == (2, 4, 8)
+    assert truth[:, :, 6:].eq(1).all() and truth[:, :, :6].eq(0).all()
+    assert predicted.eq(0.25).all()
+    points = torch.cat([torch.rand(50, 3), -torch.rand(50, 1).round()], 1)
+    plot_forecast(tmp_path / "f.png", points, predicted, truth, roi, (0.0, 1.0), title="test")
+    assert (tmp_path / "f.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

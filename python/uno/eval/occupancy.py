@@ -91,15 +91,19 @@ def _voxel_keys(xyz: torch.Tensor, voxel: float) -> torch.Tensor:
     return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
 
 
-@torch.no_grad()
-def model_scores(model, points: torch.Tensor, queries: torch.Tensor, cfg: OccupancyEvalConfig,
-                 device: torch.device) -> torch.Tensor:
-    """Occupancy probabilities [N] of ``model`` for one window's history points [P, 4] at queries [N, 4]."""
-    points = points.to(device)
-    z = model.encode(points, torch.zeros(len(points), dtype=torch.int64, device=device), 1)
-    out = [torch.sigmoid(model.decode(z, q.to(device)[None]))[0].float().cpu()
-           for q in queries.split(cfg.chunk)]
-    return torch.cat(out)
+def model_predictor(model, points: torch.Tensor, device: torch.device, chunk: int = 65_536):
+    """Encodes one window's history points [P, 4] once; returns ``predict(queries [N, 4]) -> [N]``,
+    the model's occupancy probabilities (float32, CPU), decoded ``chunk`` queries at a time."""
+    with torch.no_grad():
+        points = points.to(device)
+        z = model.encode(points, torch.zeros(len(points), dtype=torch.int64, device=device), 1)
+
+    @torch.no_grad()
+    def predict(queries: torch.Tensor) -> torch.Tensor:
+        return torch.cat([torch.sigmoid(model.decode(z, q.to(device)[None]))[0].float().cpu()
+                          for q in queries.split(chunk)])
+
+    return predict
 
 
 def evaluate(model, dataset, indices: Sequence[int], roi, cfg: OccupancyEvalConfig = OccupancyEvalConfig(),
@@ -116,7 +120,7 @@ def evaluate(model, dataset, indices: Sequence[int], roi, cfg: OccupancyEvalConf
     for index in indices:
         drawn = draw_queries(dataset, index, roi, cfg, gen)
         points = torch.as_tensor(dataset[index]["points"])
-        pooled["model"].append(model_scores(model, points, drawn["queries"], cfg, device))
+        pooled["model"].append(model_predictor(model, points, device, cfg.chunk)(drawn["queries"]))
         pooled["persistence"].append(persistence_scores(points, drawn["queries"], cfg))
         pooled["occupied"].append(drawn["occupied"])
         pooled["t"].append(drawn["queries"][:, 3])

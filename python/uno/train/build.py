@@ -2,6 +2,7 @@
 pseudo-labelled batches, and a ready :class:`Trainer`; and back from a checkpoint to a model.
 """
 
+import dataclasses
 from pathlib import Path
 from typing import Optional, Union
 
@@ -16,7 +17,7 @@ from .trainer import Trainer, seed_everything
 def build_model(section: ModelSection) -> torch.nn.Module:
     from uno.model import ModelConfig, UnO
 
-    return UnO(ModelConfig.preset(section.preset, **section.overrides))
+    return UnO(replace_nested(ModelConfig.preset(section.preset), section.overrides))
 
 
 def build_dataset(section: DataSection, seed: int, model_cfg=None) -> torch.utils.data.Dataset:
@@ -24,11 +25,25 @@ def build_dataset(section: DataSection, seed: int, model_cfg=None) -> torch.util
     from uno import data
 
     if section.dataset == "synthetic":
-        return data.SyntheticDataset(data.SyntheticConfig(seed=seed, **section.options))
+        options = dict(section.options)
+        base = data.SyntheticConfig.preset(options.pop("preset", "paper"))
+        return data.SyntheticDataset(replace_nested(base, {**options, "seed": seed}))
     adapters = {"av2": data.Av2Dataset, "kitti": data.KittiDataset, "nuscenes": data.NuScenesDataset}
     if not section.root:
         raise ValueError(f"config key 'data.root' must name the {section.dataset} folder")
     return adapters[section.dataset](section.root, **section.options)
+
+
+def replace_nested(config, overrides: dict):
+    """``dataclasses.replace`` that descends into dataclass fields given as mappings."""
+    values = {}
+    for name, value in overrides.items():
+        if not hasattr(config, name):
+            raise ValueError(f"{type(config).__name__} has no field '{name}'")
+        current = getattr(config, name)
+        values[name] = (replace_nested(current, value)
+                        if dataclasses.is_dataclass(current) and isinstance(value, dict) else value)
+    return dataclasses.replace(config, **values)
 
 
 class PseudoLabelBatch:
