@@ -20,18 +20,26 @@ def build_model(section: ModelSection) -> torch.nn.Module:
     return UnO(replace_nested(ModelConfig.preset(section.preset), section.overrides))
 
 
-def build_dataset(section: DataSection, seed: int, model_cfg=None) -> torch.utils.data.Dataset:
-    """The dataset of windows named by ``section`` (synthetic logs are generated from ``seed``)."""
-    from uno import data
+def build_dataset(section: DataSection, seed: int) -> torch.utils.data.Dataset:
+    """The dataset of windows named by ``section``; synthetic logs are generated from ``seed``.
 
+    ``section.options`` holds fields of the dataset's config: for the synthetic world a ``preset``
+    and fields of ``SyntheticConfig`` (nested: ``{"window": {"horizon_s": 3.0}}``); for real data a
+    ``window`` mapping of ``WindowConfig`` fields and the adapter's other arguments.
+    """
+    from uno.data import av2, kitti, nuscenes
+    from uno.data.synthetic import SyntheticConfig, SyntheticDataset
+    from uno.data.windows import WindowConfig
+
+    options = dict(section.options)
     if section.dataset == "synthetic":
-        options = dict(section.options)
-        base = data.SyntheticConfig.preset(options.pop("preset", "paper"))
-        return data.SyntheticDataset(replace_nested(base, {**options, "seed": seed}))
-    adapters = {"av2": data.Av2Dataset, "kitti": data.KittiDataset, "nuscenes": data.NuScenesDataset}
+        base = SyntheticConfig.preset(options.pop("preset", "paper"))
+        return SyntheticDataset(replace_nested(base, {**options, "seed": seed}))
     if not section.root:
         raise ValueError(f"config key 'data.root' must name the {section.dataset} folder")
-    return adapters[section.dataset](section.root, **section.options)
+    adapters = {"av2": av2.Av2Dataset, "kitti": kitti.KittiDataset, "nuscenes": nuscenes.NuScenesDataset}
+    window = WindowConfig.preset(section.dataset, **options.pop("window", {}))
+    return adapters[section.dataset](section.root, cfg=window, **options)
 
 
 def replace_nested(config, overrides: dict):
@@ -56,16 +64,18 @@ class PseudoLabelBatch:
         self.loss = loss
 
     def __call__(self, samples: list, seeds: list, device: torch.device):
-        from uno.data import collate_windows, pseudo_labels
+        import uno_ext
+        from uno.data.windows import collate_windows
 
         batch = collate_windows(samples)
         queries, labels = [], []
         for sample, seed in zip(samples, seeds):
-            rays = {k: v.to(device, non_blocking=True) for k, v in sample.items() if k.startswith("rays_")}
-            q, y = pseudo_labels(rays, self.loss.n_pos, self.loss.n_neg, delta=self.loss.delta,
-                                 seed=seed, mode=self.loss.mode)
-            queries.append(q.reshape(-1, 4))
-            labels.append(y.reshape(-1))
+            rays = [sample[k].to(device, non_blocking=True) for k in
+                    ("rays_origin", "rays_point", "rays_time", "rays_pos_mask", "rays_neg_mask")]
+            q, y, _ = uno_ext.sample_ray_queries(*rays, self.loss.n_pos, self.loss.n_neg,
+                                                 delta=self.loss.delta, seed=seed, mode=self.loss.mode)
+            queries.append(q)
+            labels.append(y)
         inputs = {"points": batch["points"].to(device, non_blocking=True),
                   "points_batch": batch["points_batch"].to(device, non_blocking=True),
                   "batch_size": batch["batch_size"], "queries": torch.stack(queries)}
