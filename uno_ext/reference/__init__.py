@@ -2,3 +2,4 @@
 against)."""
 
 from .sampler import sample_ray_queries  # noqa: F401
+from .voxelize import voxelize_scatter  # noqa: F401
