@@ -38,3 +38,23 @@ def test_train_rejects_a_bad_override_before_training(tmp_path):
     with pytest.raises(ValueError, match="unknown keys \\['lrate'\\]"):
         main(["train", "--config", "small", "--out", str(tmp_path), "optim.lrate=1"])
     assert not any(tmp_path.iterdir())
+
+
+def test_train_writes_checkpoint_and_logs_then_resumes(tmp_path, capsys):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from uno.train import load_checkpoint
+
+    tiny = ["optim.warmup_steps=1", "loss.n_pos=256", "loss.n_neg=256", "data.options.logs=1",
+            "data.batch_size=1", "run.progress=false", "run.log_every=1"]
+    main(["train", "--config", "small", "--out", str(tmp_path), "optim.total_steps=2", *tiny])
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["step"] == 2
+    main(["train", "--config", "small", "--out", str(tmp_path), "--resume", "optim.total_steps=3", *tiny])
+    assert "from step 2 to 3" in capsys.readouterr().out
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert state["step"] == 3 and state["config"]["loss"]["n_pos"] == 256
+    acc = EventAccumulator(str(tmp_path / "tb"))
+    acc.Reload()
+    assert [e.step for e in acc.Scalars("train/loss")] == [0, 1, 2]
+    for tag in ("train/accuracy_positive", "train/accuracy_negative", "train/lr", "train/samples_per_s"):
+        assert len(acc.Scalars(tag)) == 3, tag

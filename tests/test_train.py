@@ -255,3 +255,22 @@ def test_load_model_rebuilds_the_checkpointed_model(tmp_path, gen):
     assert loaded.cfg.features == 16 and not loaded.training
     for (name, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
         assert torch.equal(a, b), name
+
+
+def test_rays_leaving_the_roi_end_at_its_edge_and_lose_their_positive(gen):
+    from uno.train.build import clip_rays_to_roi
+
+    roi = ((-16.0, 24.0), (-20.0, 20.0))
+    origins = torch.tensor([[0.0, 0.0, 1.6], [0.0, 0.0, 1.6], [1.0, 2.0, 1.5], [0.0, 0.0, 1.6]])
+    points = torch.tensor([[10.0, 5.0, 0.0],     # inside: unchanged
+                           [48.0, 0.0, -1.6],    # leaves through x = 24 half-way
+                           [-19.0, -38.0, 1.5],  # leaves through y = -20 (u = 0.55) before x = -16 (0.85)
+                           [0.0, 30.0, 1.6]])    # straight along +y, parallel to the x slabs
+    clipped, pos = clip_rays_to_roi(origins, points, torch.ones(4, dtype=torch.bool), roi)
+    expected = torch.tensor([[10.0, 5.0, 0.0], [24.0, 0.0, 0.0], [1 - 0.55 * 20, -20.0, 1.5],
+                             [0.0, 20.0, 1.6]])
+    torch.testing.assert_close(clipped, expected)
+    assert pos.tolist() == [True, False, False, False]
+    inside = torch.rand(50, 3, generator=gen) * 10 - 5
+    same, pos = clip_rays_to_roi(torch.zeros(50, 3), inside, torch.rand(50, generator=gen) < 0.5, roi)
+    assert torch.equal(same, inside)

@@ -6,6 +6,10 @@ data:
   dataset: synthetic
   batch_size: 2
   num_workers: 0
+  options:  # the small synthetic rig and logs, with the paper's 3 s horizon (future sweeps every 0.5 s)
+    preset: small
+    logs: 2
+    window: {history: 3, interval_s: 0.3, horizon_s: 3.0, future_stride: 5}
 loss:
   mode: balanced
   n_pos: 4096

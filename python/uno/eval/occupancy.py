@@ -20,9 +20,9 @@ class OccupancyEvalConfig:
     times: Tuple[float, ...] = (0.0, 1.0, 2.0, 3.0)  # seconds after the newest history sweep
     queries_per_time: int = 20_000  # ``all`` queries per window and time
     moving_candidates: int = 200_000  # uniform draws per window, kept where an agent moves through
-    z_band: Tuple[float, float] = (-1.5, 1.0)  # metres, ego frame: the height of road users
+    z_band: Tuple[float, float] = (0.2, 2.0)  # metres, ego frame (ground at z = 0): road users' height
     voxel: float = 0.4  # persistence voxel side, metres
-    current_sweep_after: float = -0.3  # points with t > this (s) belong to the newest sweep
+    current_sweep_after: float = -0.05  # points with t > this (s) belong to the newest sweep (t = 0)
     chunk: int = 65_536  # queries per decoder call
 
 

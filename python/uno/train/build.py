@@ -54,14 +54,34 @@ def replace_nested(config, overrides: dict):
     return dataclasses.replace(config, **values)
 
 
+def clip_rays_to_roi(origins: torch.Tensor, points: torch.Tensor, pos_mask: torch.Tensor, roi):
+    """Ends rays that leave the BEV region ``roi`` = ((x_lo, x_hi), (y_lo, y_hi)) where they leave it.
+
+    A return beyond the ROI still proves the ray free up to the ROI's edge, so the clipped ray keeps
+    its negatives there; it loses its positive (the return is not in the ROI). Without this, rays to
+    far returns, picked in proportion to their length, would spend most negatives outside a small ROI.
+    Origins must lie inside the ROI. Returns (points [R, 3], pos_mask [R]).
+    """
+    lo = torch.tensor([roi[0][0], roi[1][0]], dtype=points.dtype, device=points.device)
+    hi = torch.tensor([roi[0][1], roi[1][1]], dtype=points.dtype, device=points.device)
+    d = points[:, :2] - origins[:, :2]
+    bound = torch.where(d > 0, hi, lo)
+    # Fraction of the ray at which it crosses each slab's far side (inf when parallel to it).
+    u = torch.where(d != 0, (bound - origins[:, :2]) / d, torch.full_like(d, float("inf")))
+    u_exit = u.amin(dim=1).clamp(max=1.0)
+    clipped = origins + u_exit[:, None] * (points - origins)
+    return clipped, pos_mask & (u_exit >= 1.0)
+
+
 class PseudoLabelBatch:
     """``make_batch`` for UnO: collates the windows' history points and draws each window's
-    pseudo-labels (``loss.n_pos`` + ``loss.n_neg`` queries from its rays) with its own seed, on the
-    training device.
+    pseudo-labels (``loss.n_pos`` + ``loss.n_neg`` queries from its rays, clipped to the model's
+    ``roi``) with its own seed, on the training device.
     """
 
-    def __init__(self, loss: LossSection):
+    def __init__(self, loss: LossSection, roi):
         self.loss = loss
+        self.roi = roi
 
     def __call__(self, samples: list, seeds: list, device: torch.device):
         import uno_ext
@@ -70,10 +90,13 @@ class PseudoLabelBatch:
         batch = collate_windows(samples)
         queries, labels = [], []
         for sample, seed in zip(samples, seeds):
-            rays = [sample[k].to(device, non_blocking=True) for k in
-                    ("rays_origin", "rays_point", "rays_time", "rays_pos_mask", "rays_neg_mask")]
-            q, y, _ = uno_ext.sample_ray_queries(*rays, self.loss.n_pos, self.loss.n_neg,
-                                                 delta=self.loss.delta, seed=seed, mode=self.loss.mode)
+            origins, points, times, pos_mask, neg_mask = [
+                sample[k].to(device, non_blocking=True) for k in
+                ("rays_origin", "rays_point", "rays_time", "rays_pos_mask", "rays_neg_mask")]
+            points, pos_mask = clip_rays_to_roi(origins, points, pos_mask, self.roi)
+            q, y, _ = uno_ext.sample_ray_queries(origins, points, times, pos_mask, neg_mask,
+                                                 self.loss.n_pos, self.loss.n_neg, delta=self.loss.delta,
+                                                 seed=seed, mode=self.loss.mode)
             queries.append(q)
             labels.append(y)
         inputs = {"points": batch["points"].to(device, non_blocking=True),
@@ -86,7 +109,8 @@ def build_trainer(cfg: TrainConfig, dist_info: Optional[DistInfo] = None, resume
     seed_everything(cfg.run.seed)  # before the model: its initialisation is part of the run
     model = build_model(cfg.model)
     dataset = build_dataset(cfg.data, cfg.run.seed)
-    return Trainer(cfg, model, dataset, PseudoLabelBatch(cfg.loss), dist_info=dist_info, resume=resume)
+    roi = (model.cfg.x_range, model.cfg.y_range)
+    return Trainer(cfg, model, dataset, PseudoLabelBatch(cfg.loss, roi), dist_info=dist_info, resume=resume)
 
 
 def load_model(checkpoint: Union[str, Path], device: Union[str, torch.device] = "cpu") -> torch.nn.Module:
