@@ -84,21 +84,18 @@ class PseudoLabelBatch:
         self.roi = roi
 
     def __call__(self, samples: list, seeds: list, device: torch.device):
-        import uno_ext
-        from uno.data.windows import collate_windows
+        from uno.data import collate_windows, pseudo_labels
 
         batch = collate_windows(samples)
         queries, labels = [], []
         for sample, seed in zip(samples, seeds):
-            origins, points, times, pos_mask, neg_mask = [
-                sample[k].to(device, non_blocking=True) for k in
-                ("rays_origin", "rays_point", "rays_time", "rays_pos_mask", "rays_neg_mask")]
-            points, pos_mask = clip_rays_to_roi(origins, points, pos_mask, self.roi)
-            q, y, _ = uno_ext.sample_ray_queries(origins, points, times, pos_mask, neg_mask,
-                                                 self.loss.n_pos, self.loss.n_neg, delta=self.loss.delta,
-                                                 seed=seed, mode=self.loss.mode)
-            queries.append(q)
-            labels.append(y)
+            rays = {k: v.to(device, non_blocking=True) for k, v in sample.items() if k.startswith("rays_")}
+            rays["rays_point"], rays["rays_pos_mask"] = clip_rays_to_roi(
+                rays["rays_origin"], rays["rays_point"], rays["rays_pos_mask"], self.roi)
+            q, y = pseudo_labels(rays, self.loss.n_pos, self.loss.n_neg, delta=self.loss.delta,
+                                 seed=seed, mode=self.loss.mode)
+            queries.append(q[0])
+            labels.append(y[0])
         inputs = {"points": batch["points"].to(device, non_blocking=True),
                   "points_batch": batch["points_batch"].to(device, non_blocking=True),
                   "batch_size": batch["batch_size"], "queries": torch.stack(queries)}
