@@ -29,7 +29,8 @@ class TinyWindows(torch.utils.data.Dataset):
         g = torch.Generator().manual_seed(1000 + i)
         centre = torch.rand(3, generator=g) - 0.5
         p = 20 + i % 7
-        points = torch.cat([centre + 0.3 * torch.randn(p, 3, generator=g), -torch.rand(p, 1, generator=g)], 1)
+        points = torch.cat([centre + 0.3 * torch.randn(p, 3, generator=g),
+                            -torch.rand(p, 1, generator=g)], 1)
         return {"points": points, "centre": centre}
 
 
@@ -38,11 +39,13 @@ def make_batch(samples, seeds, device, n_queries: int = 64):
     queries, labels = [], []
     for sample, seed in zip(samples, seeds):
         g = torch.Generator().manual_seed(seed)
-        q = torch.cat([2 * torch.rand(n_queries, 3, generator=g) - 1, 3 * torch.rand(n_queries, 1, generator=g)], 1)
+        q = torch.cat([2 * torch.rand(n_queries, 3, generator=g) - 1,
+                       3 * torch.rand(n_queries, 1, generator=g)], 1)
         queries.append(q)
         labels.append((q[:, :3] - sample["centre"]).norm(dim=1) < 0.5)
     points = torch.cat([s["points"] for s in samples])
-    points_batch = torch.cat([torch.full((len(s["points"]),), b, dtype=torch.int64) for b, s in enumerate(samples)])
+    points_batch = torch.cat([torch.full((len(s["points"]),), b, dtype=torch.int64)
+                              for b, s in enumerate(samples)])
     inputs = {"points": points.to(device), "points_batch": points_batch.to(device),
               "batch_size": len(samples), "queries": torch.stack(queries).to(device)}
     return inputs, torch.stack(labels).to(device)

@@ -58,3 +58,23 @@ def test_train_writes_checkpoint_and_logs_then_resumes(tmp_path, capsys):
     assert [e.step for e in acc.Scalars("train/loss")] == [0, 1, 2]
     for tag in ("train/accuracy_positive", "train/accuracy_negative", "train/lr", "train/samples_per_s"):
         assert len(acc.Scalars(tag)) == 3, tag
+
+
+def test_demo_writes_checkpoint_logs_pictures_and_score(tmp_path, capsys):
+    import json
+
+    threads = torch.get_num_threads()
+    try:
+        main(["demo", "--out", str(tmp_path), "--steps", "3", "optim.warmup_steps=1", "loss.n_pos=512",
+              "loss.n_neg=512", "data.options.logs=1", "run.progress=false"])
+    finally:
+        torch.set_num_threads(threads)
+    out = capsys.readouterr().out
+    assert "persistence" in out and "on moving objects the model" in out
+    names = {p.name for p in tmp_path.iterdir()}
+    assert {"checkpoint.pt", "tb", "forecast_0.png", "forecast_1.png", "score.json"} <= names
+    score = json.loads((tmp_path / "score.json").read_text())
+    for method in ("model", "persistence"):
+        for subset in ("all", "moving"):
+            assert 0.0 <= score[method][subset]["ap"] <= 1.0
+            assert score[method][subset]["queries"] > 0

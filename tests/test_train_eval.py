@@ -63,11 +63,18 @@ class _Disc:
     moving_mask = occupancy
 
     def __getitem__(self, index):
+        """History: a ring on the disc's rim at t = 0. Rays: from (3, -6, 0) across the disc's path to
+        targets on y = 4, emitted during each evaluation sweep."""
         g = torch.Generator().manual_seed(index)
         angles = torch.rand(300, generator=g) * 2 * torch.pi
         ring = torch.stack([angles.cos(), angles.sin(), torch.rand(300, generator=g) - 0.5,
                             torch.zeros(300)], 1)
-        return {"points": ring}
+        n = 4000
+        targets = torch.stack([torch.rand(n, generator=g) * 14 - 4, torch.full((n,), 4.0),
+                               torch.rand(n, generator=g) - 0.5], 1)
+        times = torch.randint(0, 4, (n,), generator=g).float() + 0.1 * torch.rand(n, generator=g)
+        return {"points": ring, "rays_origin": torch.tensor([3.0, -6.0, 0.0]).expand(n, 3),
+                "rays_point": targets, "rays_time": times}
 
 
 class _Forecaster(torch.nn.Module):
@@ -83,8 +90,8 @@ class _Forecaster(torch.nn.Module):
 
 
 def test_evaluate_scores_a_forecaster_above_persistence_on_the_moving_disc():
-    cfg = OccupancyEvalConfig(queries_per_time=3000, moving_candidates=20_000, z_band=(-1.0, 1.0), voxel=0.5)
-    results = evaluate(_Forecaster(), _Disc(), [0, 1], ((-4.0, 10.0), (-4.0, 4.0)), cfg)
+    cfg = OccupancyEvalConfig(queries_per_time=3000, voxel=0.5)
+    results = evaluate(_Forecaster(), _Disc(), [0, 1], ((-4.0, 10.0), (-8.0, 8.0)), cfg)
     model, persistence = results["model"], results["persistence"]
     assert model["moving"]["ap"] > 0.95
     assert persistence["moving"]["ap_at"][3.0] < 0.5  # the disc has left its last-seen place
@@ -115,3 +122,26 @@ def test_bev_maps_put_rows_along_y_and_columns_along_x(tmp_path):
     points = torch.cat([torch.rand(50, 3), -torch.rand(50, 1).round()], 1)
     plot_forecast(tmp_path / "f.png", points, predicted, truth, roi, (0.0, 1.0), title="test")
     assert (tmp_path / "f.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_queries_lie_on_the_rays_of_each_evaluation_sweep():
+    from uno.eval.occupancy import draw_queries
+
+    world, cfg = _Disc(), OccupancyEvalConfig(queries_per_time=500, behind_return=1.0)
+    sample = world[0]
+    drawn = draw_queries(world, 0, sample, ((-4.0, 10.0), (-8.0, 8.0)), cfg, torch.Generator().manual_seed(0))
+    q = drawn["queries"]
+    assert q.shape == (4 * 500, 4)
+    buckets = q[:, 3].floor()
+    assert torch.equal(torch.bincount(buckets.long()), torch.full((4,), 500))
+    assert ((q[:, 3] - buckets) < 0.1).all()
+    # Each query is on the line from the sensor to some return, at most 1 m past it.
+    origin = sample["rays_origin"][0]
+    to_query = q[:, :3] - origin
+    to_targets = sample["rays_point"] - origin
+    cos = (to_query / to_query.norm(dim=1, keepdim=True)) @ (to_targets / to_targets.norm(dim=1, keepdim=True)).T
+    best = cos.argmax(1)
+    assert (cos.max(1).values > 1 - 1e-5).all()
+    assert (to_query.norm(dim=1) <= to_targets[best].norm(dim=1) + 1.0 + 1e-4).all()
+    assert torch.equal(drawn["occupied"], world.occupancy(0, q))
+    assert drawn["subset"]["moving"].any() and not drawn["subset"]["moving"].all()

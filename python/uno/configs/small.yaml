@@ -5,21 +5,21 @@ model:
 data:
   dataset: synthetic
   batch_size: 2
-  num_workers: 0
+  num_workers: 1  # window rendering overlaps the model's step
   options:  # the small synthetic rig and logs, with the paper's 3 s horizon (future sweeps every 0.5 s)
     preset: small
     logs: 2
     window: {history: 3, interval_s: 0.3, horizon_s: 3.0, future_stride: 5}
 loss:
   mode: balanced
-  n_pos: 4096
-  n_neg: 4096
+  n_pos: 8192
+  n_neg: 8192
   delta: 0.1
 optim:
   lr: 8.0e-4
   warmup_start_lr: 8.0e-5
-  warmup_steps: 12
-  total_steps: 600
+  warmup_steps: 28
+  total_steps: 1400
   weight_decay: 1.0e-4
   grad_clip: 1.0
 run:

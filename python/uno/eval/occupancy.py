@@ -1,11 +1,15 @@
 """Held-out 4D occupancy score against the synthetic world's exact oracle (the demo's score).
 
-For each held-out window, query points are drawn at t = 0, 1, 2, 3 s after the newest history sweep:
-``all`` uniformly over the model's ROI in x, y and a height band in z; ``moving`` uniformly over the
-places a moving agent occupies at one of those times (so a point is positive where the agent is
-at time t and negative where it was or will be). The oracle labels every point. Two predictors are
-scored by average precision: the trained model, and **persistence**, "the world stays as the last sweep
-shows it": a point is occupied iff its voxel holds a point of the current sweep.
+Query points are drawn where the held-out window's LiDAR looks at t = 0, 1, 2, 3 s after the newest
+history sweep: uniformly along the rays of the sweep emitted at that time (from the sensor to 1 m
+behind the return, inside the model's ROI), at the ray's emission time. Like the paper's occupancy
+protocol, this leaves out space no sensor sees (building interiors, occluded areas), where neither a
+model trained on rays nor the baseline can know anything. The oracle labels every point; subset
+``moving`` keeps the points that lie in a moving agent's box at one of the evaluation times (so a
+point is positive where the agent is at its time and negative where it was or will be).
+
+Two predictors are scored by average precision: the trained model, and **persistence**, "the world
+stays as the last sweep shows it": a point is occupied iff its voxel holds a point of the current sweep.
 """
 
 from dataclasses import dataclass
@@ -14,13 +18,15 @@ from typing import Dict, Sequence, Tuple
 import numpy as np
 import torch
 
+from uno.train.rays import clip_rays_to_roi
+
 
 @dataclass
 class OccupancyEvalConfig:
     times: Tuple[float, ...] = (0.0, 1.0, 2.0, 3.0)  # seconds after the newest history sweep
-    queries_per_time: int = 20_000  # ``all`` queries per window and time
-    moving_candidates: int = 200_000  # uniform draws per window, kept where an agent moves through
-    z_band: Tuple[float, float] = (0.2, 2.0)  # metres, ego frame (ground at z = 0): road users' height
+    queries_per_time: int = 50_000  # per window and time
+    sweep_duration: float = 0.1  # s: rays emitted in [t, t + this) belong to the sweep at t
+    behind_return: float = 1.0  # m: queries reach this far past each return (into the object)
     voxel: float = 0.4  # persistence voxel side, metres
     current_sweep_after: float = -0.05  # points with t > this (s) belong to the newest sweep (t = 0)
     chunk: int = 65_536  # queries per decoder call
@@ -47,33 +53,35 @@ def average_precision(scores: np.ndarray, labels: np.ndarray) -> float:
     return float(np.sum(np.diff(recall, prepend=0.0) * precision))
 
 
-def draw_queries(dataset, index: int, roi, cfg: OccupancyEvalConfig, gen: torch.Generator) -> Dict:
-    """Query points of one window with oracle labels.
+def draw_queries(dataset, index: int, sample: Dict, roi, cfg: OccupancyEvalConfig,
+                 gen: torch.Generator) -> Dict:
+    """Query points along window ``index``'s rays at each evaluation time, with oracle labels.
 
-    Returns ``{"queries" [N, 4], "occupied" [N] bool, "subset": {"all", "moving": [N] bool}}``;
-    ``roi`` is ((x_lo, x_hi), (y_lo, y_hi)) in metres.
+    ``sample`` is ``dataset[index]``; ``roi`` is ((x_lo, x_hi), (y_lo, y_hi)) in metres. Returns
+    ``{"queries" [N, 4], "occupied" [N] bool, "subset": {"all", "moving": [N] bool}}``.
     """
-    def uniform_xyz(n):
-        lo = torch.tensor([roi[0][0], roi[1][0], cfg.z_band[0]])
-        hi = torch.tensor([roi[0][1], roi[1][1], cfg.z_band[1]])
-        return lo + (hi - lo) * torch.rand(n, 3, generator=gen)
-
-    def at_times(xyz):
-        return torch.cat([torch.cat([xyz, torch.full((len(xyz), 1), t)], 1) for t in cfg.times])
-
-    everywhere = at_times(uniform_xyz(cfg.queries_per_time))
-    candidates = uniform_xyz(cfg.moving_candidates)
-    moves_through = torch.zeros(len(candidates), dtype=torch.bool)
+    origins, points, times = sample["rays_origin"], sample["rays_point"], sample["rays_time"]
+    clipped, _ = clip_rays_to_roi(origins, points, torch.ones(len(points), dtype=torch.bool), roi)
+    reaches = torch.where((clipped == points).all(1), cfg.behind_return, 0.0)  # stop at the ROI edge
+    queries = []
     for t in cfg.times:
-        at_t = torch.cat([candidates, torch.full((len(candidates), 1), t)], 1)
-        moves_through |= torch.as_tensor(dataset.moving_mask(index, at_t), dtype=torch.bool)
-    moving = at_times(candidates[moves_through])
-    queries = torch.cat([everywhere, moving])
-    subset = torch.zeros(len(queries), dtype=torch.bool)
-    subset[len(everywhere):] = True
+        rays = torch.nonzero((times >= t) & (times < t + cfg.sweep_duration)).flatten()
+        if len(rays) == 0:
+            raise ValueError(f"window {index} has no rays emitted in [{t}, {t + cfg.sweep_duration}) s")
+        pick = rays[torch.randint(len(rays), (cfg.queries_per_time,), generator=gen)]
+        direction = clipped[pick] - origins[pick]
+        length = direction.norm(dim=1, keepdim=True).clamp(min=1e-6)
+        along = torch.rand(len(pick), 1, generator=gen) * (length + reaches[pick, None])
+        xyz = origins[pick] + direction / length * along
+        queries.append(torch.cat([xyz, times[pick, None]], 1))
+    queries = torch.cat(queries)
+    moving = torch.zeros(len(queries), dtype=torch.bool)
+    for t in cfg.times:
+        at_t = torch.cat([queries[:, :3], torch.full((len(queries), 1), t)], 1)
+        moving |= torch.as_tensor(dataset.moving_mask(index, at_t), dtype=torch.bool)
     return {"queries": queries,
             "occupied": torch.as_tensor(dataset.occupancy(index, queries), dtype=torch.bool),
-            "subset": {"all": ~subset, "moving": subset}}
+            "subset": {"all": torch.ones(len(queries), dtype=torch.bool), "moving": moving}}
 
 
 def persistence_scores(points: torch.Tensor, queries: torch.Tensor, cfg: OccupancyEvalConfig) -> torch.Tensor:
@@ -118,12 +126,13 @@ def evaluate(model, dataset, indices: Sequence[int], roi, cfg: OccupancyEvalConf
     model.eval()
     pooled = {"model": [], "persistence": [], "occupied": [], "t": [], "all": [], "moving": []}
     for index in indices:
-        drawn = draw_queries(dataset, index, roi, cfg, gen)
-        points = torch.as_tensor(dataset[index]["points"])
+        sample = dataset[index]
+        drawn = draw_queries(dataset, index, sample, roi, cfg, gen)
+        points = torch.as_tensor(sample["points"])
         pooled["model"].append(model_predictor(model, points, device, cfg.chunk)(drawn["queries"]))
         pooled["persistence"].append(persistence_scores(points, drawn["queries"], cfg))
         pooled["occupied"].append(drawn["occupied"])
-        pooled["t"].append(drawn["queries"][:, 3])
+        pooled["t"].append(_time_bucket(drawn["queries"][:, 3], cfg))
         for name in ("all", "moving"):
             pooled[name].append(drawn["subset"][name])
     model.train(was_training)
@@ -141,6 +150,12 @@ def evaluate(model, dataset, indices: Sequence[int], roi, cfg: OccupancyEvalConf
                 "occupied": float(labels.mean()) if len(labels) else float("nan"),
             }
     return results
+
+
+def _time_bucket(t: torch.Tensor, cfg: OccupancyEvalConfig) -> torch.Tensor:
+    """The evaluation time each query's emission time belongs to."""
+    times = torch.tensor(cfg.times, dtype=t.dtype)
+    return times[(t[:, None] - times).abs().argmin(1)]
 
 
 def format_results(results: Dict) -> str:

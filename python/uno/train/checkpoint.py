@@ -91,23 +91,23 @@ def _corrupt(path: Path, e: Exception) -> CheckpointError:
                            f"{_first_line(e)}")
 
 
-def rng_state() -> dict:
-    """The torch, CUDA, NumPy and Python random states, as tensors and plain containers."""
+def rng_state(device: torch.device = torch.device("cpu")) -> dict:
+    """The torch CPU, ``device``'s CUDA (if it is a GPU), NumPy and Python random states, as tensors
+    and plain containers."""
     kind, keys, pos, has_gauss, gauss = np.random.get_state()
     return {
         "torch": torch.get_rng_state(),
-        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        "cuda": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
         "numpy": [kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, gauss],
         "python": random.getstate(),
     }
 
 
-def set_rng_state(state: dict) -> None:
+def set_rng_state(state: dict, device: torch.device = torch.device("cpu")) -> None:
     """Restores what :func:`rng_state` returned."""
     torch.set_rng_state(state["torch"])
-    if state["cuda"]:
-        torch.cuda.set_rng_state_all(state["cuda"])
+    if state["cuda"] is not None and device.type == "cuda":
+        torch.cuda.set_rng_state(state["cuda"], device)
     kind, keys, pos, has_gauss, gauss = state["numpy"]
     np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, gauss))
     random.setstate(state["python"])
-

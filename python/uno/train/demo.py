@@ -4,6 +4,7 @@ persistence baseline, printed and written to ``score.json``.
 """
 
 import json
+import os
 import time
 from pathlib import Path
 from typing import Optional, Sequence
@@ -28,6 +29,8 @@ def run_demo(out_dir, steps: Optional[int] = None, overrides: Sequence[str] = ()
     out = Path(out_dir)
     extra = [f"optim.total_steps={steps}"] if steps else []
     cfg = load_config("small", [f"run.out_dir={out}", *extra, *overrides])
+    # One core per data worker, the rest for the model: on 2 cores, more threads only contend.
+    torch.set_num_threads(max(1, (os.cpu_count() or 1) - cfg.data.num_workers))
 
     print(f"[1/4] generating synthetic training logs (seed {cfg.run.seed})", flush=True)
     trainer = build_trainer(cfg, resume=True)

@@ -24,7 +24,8 @@ def make_optimizer(model: torch.nn.Module, cfg: OptimSection) -> torch.optim.Ada
                              weight_decay=cfg.weight_decay)
 
 
-def make_scheduler(optimizer: torch.optim.Optimizer, cfg: OptimSection) -> torch.optim.lr_scheduler.LambdaLR:
+def make_scheduler(optimizer: torch.optim.Optimizer,
+                   cfg: OptimSection) -> torch.optim.lr_scheduler.LambdaLR:
     """A ``LambdaLR`` whose learning rate at step s is ``lr_at(s, cfg)``; call ``step()`` after each update."""
     if not 0 <= cfg.warmup_steps < cfg.total_steps:
         raise ValueError(f"optim.warmup_steps must be in [0, optim.total_steps), got "

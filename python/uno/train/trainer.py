@@ -61,7 +61,8 @@ class Trainer:
         self.make_batch = make_batch
         self.optimizer = make_optimizer(self.model, cfg.optim)
         self.scheduler = make_scheduler(self.optimizer, cfg.optim)
-        self.bf16 = cfg.run.precision == "bf16" or (cfg.run.precision == "auto" and self.device.type == "cuda")
+        self.bf16 = cfg.run.precision == "bf16" or (cfg.run.precision == "auto"
+                                                    and self.device.type == "cuda")
         self.out_dir = Path(cfg.run.out_dir)
         self.checkpoint_path = self.out_dir / "checkpoint.pt"
         self.step = 0
@@ -141,9 +142,9 @@ class Trainer:
         """Collects every process's RNG state, then rank 0 writes the checkpoint atomically."""
         rngs = [None] * self.dist.world_size
         if self.dist.enabled:
-            dist.all_gather_object(rngs, rng_state())
+            dist.all_gather_object(rngs, rng_state(self.device))
         else:
-            rngs = [rng_state()]
+            rngs = [rng_state(self.device)]
         if not self.dist.is_main:
             return
         save_checkpoint(path, {
@@ -170,7 +171,7 @@ class Trainer:
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.step = int(state["step"])
-        set_rng_state(state["rng"][self.dist.rank])
+        set_rng_state(state["rng"][self.dist.rank], self.device)
 
 
 class _Window:

@@ -26,7 +26,8 @@ def bev_queries(roi, cell: float, heights: Sequence[float], t: float) -> Tuple[t
     return q, (len(ys), len(xs))
 
 
-def forecast_maps(predict: Callable[[torch.Tensor], torch.Tensor], oracle: Callable[[torch.Tensor], torch.Tensor],
+def forecast_maps(predict: Callable[[torch.Tensor], torch.Tensor],
+                  oracle: Callable[[torch.Tensor], torch.Tensor],
                   roi, cell: float, heights: Sequence[float], times: Sequence[float]):
     """[T, rows, cols] BEV maps of ``predict(queries) -> prob [N]`` and ``oracle(queries) -> bool [N]``."""
     predicted, truth = [], []
@@ -47,7 +48,7 @@ def plot_forecast(path: Union[str, Path], points: torch.Tensor, predicted: torch
     (x_lo, x_hi), (y_lo, y_hi) = roi
     extent = (x_lo, x_hi, y_lo, y_hi)
     fig, axes = plt.subplots(2, len(times) + 1, figsize=(3.2 * (len(times) + 1), 6.4), squeeze=False)
-    p = points.cpu()
+    p = points.cpu().numpy()
     history = axes[0, 0].scatter(p[:, 0], p[:, 1], c=p[:, 3], s=0.3, cmap="viridis")
     axes[0, 0].set_title("input sweeps (colour: t [s])")
     fig.colorbar(history, ax=axes[0, 0], fraction=0.046)
@@ -55,10 +56,10 @@ def plot_forecast(path: Union[str, Path], points: torch.Tensor, predicted: torch
     axes[1, 0].scatter(newest[:, 0], newest[:, 1], s=0.3, c="k")
     axes[1, 0].set_title("newest sweep (persistence)")
     for col, t in enumerate(times, start=1):
-        axes[0, col].imshow(predicted[col - 1].cpu(), origin="lower", extent=extent, vmin=0, vmax=1, cmap="magma")
-        axes[0, col].set_title(f"model, t = {t:g} s")
-        axes[1, col].imshow(truth[col - 1].cpu(), origin="lower", extent=extent, vmin=0, vmax=1, cmap="magma")
-        axes[1, col].set_title(f"oracle, t = {t:g} s")
+        for row, (maps, who) in enumerate(((predicted, "model"), (truth, "oracle"))):
+            axes[row, col].imshow(maps[col - 1].cpu().numpy(), origin="lower", extent=extent, vmin=0, vmax=1,
+                                  cmap="magma")
+            axes[row, col].set_title(f"{who}, t = {t:g} s")
     for ax in axes.flat:
         ax.set_xlim(x_lo, x_hi)
         ax.set_ylim(y_lo, y_hi)
