@@ -1,0 +1,124 @@
+"""From a :class:`TrainConfig` to the real parts: the UnO model, the dataset of windows, the
+pseudo-labelled batches, and a ready :class:`Trainer`; and back from a checkpoint to a model.
+"""
+
+import dataclasses
+from pathlib import Path
+from typing import Optional, Union
+
+import torch
+
+from .checkpoint import load_checkpoint
+from .config import DataSection, LossSection, ModelSection, TrainConfig, from_dict
+from .distributed import DistInfo
+from .trainer import Trainer, seed_everything
+
+
+def build_model(section: ModelSection) -> torch.nn.Module:
+    from uno.model import ModelConfig, UnO
+
+    return UnO(replace_nested(ModelConfig.preset(section.preset), section.overrides))
+
+
+def build_dataset(section: DataSection, seed: int) -> torch.utils.data.Dataset:
+    """The dataset of windows named by ``section``; synthetic logs are generated from ``seed``.
+
+    ``section.options`` holds fields of the dataset's config: for the synthetic world a ``preset``
+    and fields of ``SyntheticConfig`` (nested: ``{"window": {"horizon_s": 3.0}}``); for real data a
+    ``window`` mapping of ``WindowConfig`` fields and the adapter's other arguments.
+    """
+    from uno.data import av2, kitti, nuscenes
+    from uno.data.synthetic import SyntheticConfig, SyntheticDataset
+    from uno.data.windows import WindowConfig
+
+    options = dict(section.options)
+    if section.dataset == "synthetic":
+        base = SyntheticConfig.preset(options.pop("preset", "paper"))
+        return SyntheticDataset(replace_nested(base, {**options, "seed": seed}))
+    if not section.root:
+        raise ValueError(f"config key 'data.root' must name the {section.dataset} folder")
+    adapters = {"av2": av2.Av2Dataset, "kitti": kitti.KittiDataset, "nuscenes": nuscenes.NuScenesDataset}
+    window = WindowConfig.preset(section.dataset, **options.pop("window", {}))
+    return adapters[section.dataset](section.root, cfg=window, **options)
+
+
+def replace_nested(config, overrides: dict):
+    """``dataclasses.replace`` that descends into dataclass fields given as mappings."""
+    values = {}
+    for name, value in overrides.items():
+        if not hasattr(config, name):
+            raise ValueError(f"{type(config).__name__} has no field '{name}'")
+        current = getattr(config, name)
+        values[name] = (replace_nested(current, value)
+                        if dataclasses.is_dataclass(current) and isinstance(value, dict) else value)
+    return dataclasses.replace(config, **values)
+
+
+def clip_rays_to_roi(origins: torch.Tensor, points: torch.Tensor, pos_mask: torch.Tensor, roi):
+    """Ends rays that leave the BEV region ``roi`` = ((x_lo, x_hi), (y_lo, y_hi)) where they leave it.
+
+    A return beyond the ROI still proves the ray free up to the ROI's edge, so the clipped ray keeps
+    its negatives there; it loses its positive (the return is not in the ROI). Without this, rays to
+    far returns, picked in proportion to their length, would spend most negatives outside a small ROI.
+    Origins must lie inside the ROI. Returns (points [R, 3], pos_mask [R]).
+    """
+    lo = torch.tensor([roi[0][0], roi[1][0]], dtype=points.dtype, device=points.device)
+    hi = torch.tensor([roi[0][1], roi[1][1]], dtype=points.dtype, device=points.device)
+    d = points[:, :2] - origins[:, :2]
+    bound = torch.where(d > 0, hi, lo)
+    # Fraction of the ray at which it crosses each slab's far side (inf when parallel to it).
+    u = torch.where(d != 0, (bound - origins[:, :2]) / d, torch.full_like(d, float("inf")))
+    u_exit = u.amin(dim=1).clamp(max=1.0)
+    clipped = origins + u_exit[:, None] * (points - origins)
+    return clipped, pos_mask & (u_exit >= 1.0)
+
+
+class PseudoLabelBatch:
+    """``make_batch`` for UnO: collates the windows' history points and draws each window's
+    pseudo-labels (``loss.n_pos`` + ``loss.n_neg`` queries from its rays, clipped to the model's
+    ``roi``) with its own seed, on the training device.
+    """
+
+    def __init__(self, loss: LossSection, roi):
+        self.loss = loss
+        self.roi = roi
+
+    def __call__(self, samples: list, seeds: list, device: torch.device):
+        from uno.data import collate_windows, pseudo_labels
+
+        batch = collate_windows(samples)
+        queries, labels = [], []
+        for sample, seed in zip(samples, seeds):
+            rays = {k: v.to(device, non_blocking=True) for k, v in sample.items() if k.startswith("rays_")}
+            rays["rays_point"], rays["rays_pos_mask"] = clip_rays_to_roi(
+                rays["rays_origin"], rays["rays_point"], rays["rays_pos_mask"], self.roi)
+            q, y = pseudo_labels(rays, self.loss.n_pos, self.loss.n_neg, delta=self.loss.delta,
+                                 seed=seed, mode=self.loss.mode)
+            queries.append(q[0])
+            labels.append(y[0])
+        inputs = {"points": batch["points"].to(device, non_blocking=True),
+                  "points_batch": batch["points_batch"].to(device, non_blocking=True),
+                  "batch_size": batch["batch_size"], "queries": torch.stack(queries)}
+        return inputs, torch.stack(labels)
+
+
+def build_trainer(cfg: TrainConfig, dist_info: Optional[DistInfo] = None, resume: bool = False) -> Trainer:
+    seed_everything(cfg.run.seed)  # before the model: its initialisation is part of the run
+    model = build_model(cfg.model)
+    dataset = build_dataset(cfg.data, cfg.run.seed)
+    roi = (model.cfg.x_range, model.cfg.y_range)
+    return Trainer(cfg, model, dataset, PseudoLabelBatch(cfg.loss, roi), dist_info=dist_info, resume=resume)
+
+
+def load_model(checkpoint: Union[str, Path], device: Union[str, torch.device] = "cpu") -> torch.nn.Module:
+    """The trained UnO of a training checkpoint, in eval mode on ``device``.
+
+    Query it with ``torch.sigmoid(model(points, points_batch, batch_size, queries))``: occupancy
+    probabilities at queries [B, Q, 4] (x, y, z metres in the ego frame, t seconds after the newest
+    history sweep) given the history points [P, 4].
+    """
+    state = load_checkpoint(checkpoint)
+    cfg = from_dict(TrainConfig, state["config"], "")
+    model = build_model(cfg.model)
+    model.load_state_dict(state["model"])
+    return model.to(device).eval()
