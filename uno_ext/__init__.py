@@ -29,8 +29,9 @@ if _C.torch_version != torch.__version__.split("+")[0]:
 from . import reference  # noqa: E402
 from ._build_info import build_info  # noqa: E402
 from .gather import deformable_gather  # noqa: E402
+from .render import render_depth  # noqa: E402
 from .sampler import sample_ray_queries  # noqa: E402
 from .voxelize import voxelize_scatter  # noqa: E402
 
-__all__ = ["build_info", "deformable_gather", "reference", "__version__", "sample_ray_queries",
+__all__ = ["build_info", "deformable_gather", "reference", "__version__", "render_depth", "sample_ray_queries",
            "voxelize_scatter"]

@@ -2,5 +2,6 @@
 against)."""
 
 from .gather import deformable_gather  # noqa: F401
+from .render import render_depth  # noqa: F401
 from .sampler import sample_ray_queries  # noqa: F401
 from .voxelize import voxelize_scatter  # noqa: F401
