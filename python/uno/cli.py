@@ -35,6 +35,18 @@ def demo(args: argparse.Namespace) -> None:
     run_demo(args.out, steps=args.steps, overrides=args.overrides)
 
 
+def evaluate(args: argparse.Namespace) -> None:
+    """Point cloud forecasting benchmark: renderer, baselines, paper-shaped tables (uno.eval.benchmark)."""
+    from uno.eval.benchmark import run_benchmark
+
+    given = {"Unbalanced UnO": args.unbalanced, "Free-Space-Rendering": args.free_space,
+             "Depth-Rendering": args.depth_rendering}
+    run_benchmark(args.checkpoint, args.out, args.overrides, renderer=args.renderer,
+                  renderer_steps=args.renderer_steps, windows=args.windows, ray_stride=args.ray_stride,
+                  mode=args.mode, baseline_checkpoints=given, train_baselines=args.train_baselines,
+                  eval_root=args.eval_root)
+
+
 def info(args: argparse.Namespace) -> None:
     """Versions, the native ops and the devices they were built for, and a preset's parameter counts."""
     import torch
@@ -70,6 +82,22 @@ def parser() -> argparse.ArgumentParser:
     d.add_argument("--steps", type=int, default=None, help="training steps (default: the small preset's)")
     d.add_argument("overrides", nargs="*", metavar="section.key=value", help="small-config overrides")
     d.set_defaults(func=demo)
+
+    e = sub.add_parser("eval", help="point cloud forecasting: UnO and the baselines -> results.md/json")
+    e.add_argument("--checkpoint", required=True, help="a UnO training checkpoint (uno train / uno demo)")
+    e.add_argument("--out", default="runs/eval", help="output folder")
+    e.add_argument("--renderer", default="small", help="renderer preset: paper or small")
+    e.add_argument("--renderer-steps", type=int, default=500, help="renderer training steps")
+    e.add_argument("--windows", type=int, default=8, help="held-out windows evaluated (spread evenly)")
+    e.add_argument("--ray-stride", type=int, default=5, help="score every n-th future ray")
+    e.add_argument("--mode", default="evalkit", choices=("evalkit", "4d-occ"), help="scoring protocol")
+    e.add_argument("--eval-root", help="AV2/KITTI/nuScenes split folder to evaluate (real data)")
+    e.add_argument("--unbalanced", help="checkpoint of an Unbalanced UnO (loss.mode=unbalanced)")
+    e.add_argument("--free-space", help="checkpoint of a Free-Space-Rendering world model")
+    e.add_argument("--depth-rendering", help="checkpoint of a Depth-Rendering world model")
+    e.add_argument("--train-baselines", action="store_true", help="train the baselines not given")
+    e.add_argument("overrides", nargs="*", metavar="section.key=value", help="overrides of the checkpoint config")
+    e.set_defaults(func=evaluate)
 
     i = sub.add_parser("info", help="versions, native ops and devices, parameter counts")
     i.add_argument("--preset", default="paper", help="model preset whose parameters to count")

@@ -1,0 +1,163 @@
+"""The learned rendering head (paper appendix "Rendering Header"): occupancy along a ray -> its depth.
+
+A query ray (origin o, unit direction u, time t) is sampled at N_r points o + u * d_i, d_i = step * i
+(paper: N_r = 2000, step 0.1 m), all at time t. UnO's logits at the points inside its BEV ROI go through a
+linear layer to ``width`` (256) features; points outside take rows of a learned [N_r, width] embedding; a
+sinusoidal encoding of d_i is added; a 1D CNN (kernel 4, stride 2, no padding; 64-32-16-16-16-8 channels,
+ReLU between) reduces the N_r x width map to 8 x 29 = 232 features; an MLP 232-64-32-16-1 gives the depth (m).
+"""
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Tuple
+
+import torch
+from torch import nn
+from tqdm import tqdm
+
+
+@dataclass
+class RendererConfig:
+    """Shape and training of the rendering head. ``n_points`` samples every ``step`` metres."""
+
+    n_points: int = 2000
+    step: float = 0.1
+    width: int = 256
+    conv_channels: Tuple[int, ...] = (64, 32, 16, 16, 16, 8)
+    kernel: int = 4
+    stride: int = 2
+    mlp_widths: Tuple[int, ...] = (64, 32, 16)
+    rays_per_sweep: int = 90  # 450 rays per step over the 5 future sweeps
+    lr: float = 1e-3  # Adam; the paper gives no renderer learning rate
+    chunk_rays: int = 256  # rays per UnO decoder call at inference (bounds memory)
+
+    def __post_init__(self):
+        self.conv_channels = tuple(int(c) for c in self.conv_channels)
+        self.mlp_widths = tuple(int(w) for w in self.mlp_widths)
+        if self.n_points < 1 or not self.step > 0 or self.width < 2 or self.width % 2:
+            raise ValueError(f"RendererConfig: need n_points >= 1, step > 0 and an even width, got "
+                             f"{self.n_points}, {self.step}, {self.width}")
+        if self.conv_length() < 1:
+            raise ValueError(f"RendererConfig: n_points {self.n_points} is too short for "
+                             f"{len(self.conv_channels)} convolutions of kernel {self.kernel}, stride {self.stride}")
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> "RendererConfig":
+        """``paper`` (2000 points at 0.1 m, 256 features, 90 rays per future sweep) or ``small`` (256
+        points at 0.2 m for the small model's 40 m ROI, 64 features, 16 rays per sweep: CPU runs)."""
+        presets = {"paper": cls(), "small": cls(n_points=256, step=0.2, width=64, rays_per_sweep=16,
+                                                chunk_rays=64)}
+        if name not in presets:
+            raise ValueError(f"RendererConfig.preset: argument 'name' must be one of {sorted(presets)}, "
+                             f"got {name!r}")
+        return dataclasses.replace(presets[name], **overrides)
+
+    @property
+    def max_depth(self) -> float:
+        """Depth of the last sample (m)."""
+        return self.step * (self.n_points - 1)
+
+    def conv_length(self) -> int:
+        """Length of the CNN's output (29 for the paper's 2000 points)."""
+        length = self.n_points
+        for _ in self.conv_channels:
+            length = (length - self.kernel) // self.stride + 1
+        return length
+
+
+def ray_queries(origins: torch.Tensor, directions: torch.Tensor, times: torch.Tensor,
+                cfg: RendererConfig) -> torch.Tensor:
+    """[R, N_r, 4] queries (x, y, z, t) at depths step * i along each ray.
+
+    origins [R, 3] (m), directions [R, 3] unit, times [R] (s, relative to the reference time).
+    """
+    depths = torch.arange(cfg.n_points, dtype=origins.dtype, device=origins.device) * cfg.step
+    xyz = origins[:, None, :] + directions[:, None, :] * depths[None, :, None]
+    return torch.cat([xyz, times[:, None, None].expand(-1, cfg.n_points, 1).to(xyz.dtype)], dim=2)
+
+
+def in_roi(queries: torch.Tensor, x_range, y_range) -> torch.Tensor:
+    """bool [...]: queries [..., >= 2] inside the half-open BEV ROI x_range x y_range."""
+    x, y = queries[..., 0], queries[..., 1]
+    return (x >= x_range[0]) & (x < x_range[1]) & (y >= y_range[0]) & (y < y_range[1])
+
+
+def logits_along_rays(model, z: torch.Tensor, origins: torch.Tensor, directions: torch.Tensor,
+                      times: torch.Tensor, cfg: RendererConfig):
+    """UnO logits at the ray samples inside its ROI (0 elsewhere) and the inside mask, both [R, N_r].
+
+    ``z`` is the [1, rows, cols, F] map of one window; only inside points are decoded. Keeps the graph, so
+    the Depth-Rendering and Free-Space-Rendering objectives can train the world model through it.
+    """
+    queries = ray_queries(origins, directions, times, cfg)
+    inside = in_roi(queries, model.cfg.x_range, model.cfg.y_range)
+    logits = queries.new_zeros(inside.shape)
+    if inside.any():
+        logits = logits.masked_scatter(inside, model.decode(z, queries[inside][None])[0].to(logits.dtype))
+    return logits, inside
+
+
+def sinusoidal_encoding(n: int, width: int) -> torch.Tensor:
+    """[n, width] transformer-style encoding of the sample index (so of the depth step * i)."""
+    position = torch.arange(n, dtype=torch.float64)[:, None]
+    freq = torch.exp(-torch.arange(0, width, 2, dtype=torch.float64) / width * torch.log(torch.tensor(1e4)))
+    enc = torch.zeros(n, width, dtype=torch.float64)
+    enc[:, 0::2] = torch.sin(position * freq)
+    enc[:, 1::2] = torch.cos(position * freq)
+    return enc.float()
+
+
+class RenderHead(nn.Module):
+    """logits [R, N_r] and inside mask [R, N_r] -> depth [R] (m)."""
+
+    def __init__(self, cfg: RendererConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.occupancy_encoder = nn.Linear(1, cfg.width)
+        self.out_of_roi = nn.Parameter(torch.randn(cfg.n_points, cfg.width) * 0.02)
+        self.register_buffer("depth_encoding", sinusoidal_encoding(cfg.n_points, cfg.width), persistent=False)
+        layers, channels = [], cfg.width
+        for i, c in enumerate(cfg.conv_channels):
+            layers.append(nn.Conv1d(channels, c, cfg.kernel, cfg.stride))
+            if i + 1 < len(cfg.conv_channels):
+                layers.append(nn.ReLU())
+            channels = c
+        self.cnn = nn.Sequential(*layers)
+        mlp, width = [], channels * cfg.conv_length()
+        for w in cfg.mlp_widths:
+            mlp += [nn.Linear(width, w), nn.ReLU()]
+            width = w
+        mlp.append(nn.Linear(width, 1))
+        self.mlp = nn.Sequential(*mlp)
+
+    @property
+    def flat_features(self) -> int:
+        """Width of the flattened CNN output (232 for the paper preset)."""
+        return self.mlp[0].in_features
+
+    def forward(self, logits: torch.Tensor, inside: torch.Tensor) -> torch.Tensor:
+        n = self.cfg.n_points
+        if logits.dim() != 2 or logits.shape[1] != n or inside.shape != logits.shape:
+            raise ValueError(f"RenderHead: arguments 'logits' and 'inside' must be [R, {n}], got "
+                             f"{tuple(logits.shape)} and {tuple(inside.shape)}")
+        encoded = self.occupancy_encoder(logits[..., None].to(self.out_of_roi.dtype))   # [R, N, W]
+        x = torch.where(inside[..., None], encoded, self.out_of_roi) + self.depth_encoding
+        x = self.cnn(x.transpose(1, 2))                                                  # [R, C, L]
+        return self.mlp(x.flatten(1))[:, 0]
+
+
+@torch.no_grad()
+def render_rays(model, head: RenderHead, z: torch.Tensor, origins: torch.Tensor, directions: torch.Tensor,
+                times: torch.Tensor, progress: bool = False) -> torch.Tensor:
+    """Depth [R] (m) of any number of rays of one window, ``head.cfg.chunk_rays`` rays at a time.
+
+    Needs only the rays' origins [R, 3], unit directions [R, 3] and times [R]; memory is bounded by the
+    chunk (chunk_rays * N_r decoder queries), whatever R is.
+    """
+    chunk = head.cfg.chunk_rays
+    out = origins.new_empty(origins.shape[0])
+    for r0 in tqdm(range(0, origins.shape[0], chunk), desc="render", unit="chunk", disable=not progress):
+        sl = slice(r0, r0 + chunk)
+        logits, inside = logits_along_rays(model, z, origins[sl], directions[sl], times[sl], head.cfg)
+        out[sl] = head(logits, inside).to(out.dtype)
+    return out

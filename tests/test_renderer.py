@@ -1,0 +1,195 @@
+"""The learned rendering head, ray queries, chunked rendering and the ray objectives of the baselines."""
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+import uno_ext
+from uno.eval import baselines, ray_training
+from uno.model.renderer import (RendererConfig, RenderHead, in_roi, logits_along_rays, ray_queries,
+                                render_rays)
+
+WALL_X = 6.0  # the stand-in world: everything with x > WALL_X is occupied
+
+
+class WallWorld(torch.nn.Module):
+    """A stand-in world model on UnO's interface: occupancy logit +8 beyond x = WALL_X, -8 before it.
+
+    Records every decode call's query count so tests can see what was decoded.
+    """
+
+    def __init__(self, x_range=(-20.0, 30.0), y_range=(-20.0, 20.0)):
+        super().__init__()
+        self.cfg = SimpleNamespace(x_range=x_range, y_range=y_range)
+        self.scale = torch.nn.Parameter(torch.tensor(8.0))
+        self.decoded = []
+
+    def encode(self, points, points_batch, batch_size):
+        return torch.zeros(batch_size, 1, 1, 1)
+
+    def decode(self, z, queries):
+        self.decoded.append(queries.shape[1])
+        return self.scale * torch.sign(queries[..., 0] - WALL_X)
+
+
+def wall_window(gen, n_rays=200, sweeps=5):
+    """A window dict whose future rays start near the origin and end on the wall x = WALL_X."""
+    origins = (torch.rand(n_rays, 3, generator=gen) - 0.5) * torch.tensor([2.0, 2.0, 0.2])
+    angle = (torch.rand(n_rays, generator=gen) - 0.5) * 1.4  # within +-40 degrees of +x
+    u = torch.stack([torch.cos(angle), torch.sin(angle), torch.zeros_like(angle)], dim=1)
+    depth = (WALL_X - origins[:, 0]) / u[:, 0]
+    sweep = torch.arange(n_rays) % (sweeps + 1)
+    return {"points": torch.rand(10, 4, generator=gen), "rays_origin": origins,
+            "rays_point": origins + u * depth[:, None], "rays_time": sweep.float() * 0.6,
+            "rays_sweep": sweep}
+
+
+def test_paper_head_matches_the_appendix():
+    cfg = RendererConfig.preset("paper")
+    head = RenderHead(cfg)
+    assert (cfg.n_points, cfg.step, cfg.rays_per_sweep) == (2000, 0.1, 90)
+    assert cfg.conv_length() == 29 and head.flat_features == 232
+    convs = [m for m in head.cnn if isinstance(m, torch.nn.Conv1d)]
+    assert [c.out_channels for c in convs] == [64, 32, 16, 16, 16, 8]
+    assert all(c.kernel_size == (4,) and c.stride == (2,) and c.padding == (0,) for c in convs)
+    linears = [m for m in head.mlp if isinstance(m, torch.nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in linears] == [(232, 64), (64, 32), (32, 16), (16, 1)]
+    assert head.occupancy_encoder.out_features == 256 and head.out_of_roi.shape == (2000, 256)
+    assert head(torch.randn(3, 2000), torch.rand(3, 2000) > 0.5).shape == (3,)
+
+
+def test_ray_queries_hand_checked():
+    cfg = RendererConfig.preset("small", n_points=8, step=0.5, conv_channels=(4,), kernel=2)
+    q = ray_queries(torch.tensor([[1.0, 2.0, 3.0]]), torch.tensor([[0.0, 1.0, 0.0]]), torch.tensor([0.6]), cfg)
+    expected = torch.tensor([[1.0, 2.0 + 0.5 * i, 3.0, 0.6] for i in range(8)])
+    torch.testing.assert_close(q[0], expected)
+
+
+def test_in_roi_is_half_open():
+    q = torch.tensor([[-20.0, 0.0], [30.0, 0.0], [29.99, 19.99], [0.0, 20.0]])
+    assert in_roi(q, (-20.0, 30.0), (-20.0, 20.0)).tolist() == [True, False, True, False]
+
+
+def test_out_of_roi_samples_ignore_the_logits(gen):
+    head = RenderHead(RendererConfig.preset("small"))
+    n = head.cfg.n_points
+    logits = torch.randn(4, n, generator=gen)
+    outside = torch.zeros(4, n, dtype=torch.bool)
+    same = head(logits, outside), head(torch.randn(4, n, generator=gen), outside)
+    torch.testing.assert_close(same[0], same[1])
+    inside = torch.ones(4, n, dtype=torch.bool)
+    assert not torch.allclose(head(logits, inside), head(logits + 3, inside))
+
+
+def test_only_samples_inside_the_roi_are_decoded():
+    world = WallWorld(x_range=(-20.0, 10.0))
+    cfg = RendererConfig.preset("small")  # 256 samples every 0.2 m
+    logits, inside = logits_along_rays(world, None, torch.zeros(1, 3), torch.tensor([[1.0, 0.0, 0.0]]),
+                                       torch.zeros(1), cfg)
+    depth = torch.arange(cfg.n_points) * cfg.step
+    assert torch.equal(inside[0], depth < 10.0)
+    assert world.decoded == [int((depth < 10.0).sum())]
+    torch.testing.assert_close(logits[0], torch.where(depth < 10.0, 8 * torch.sign(depth - WALL_X),
+                                                      torch.zeros(())))
+
+
+def test_chunked_rendering_matches_one_chunk(gen):
+    world = WallWorld()
+    head = RenderHead(RendererConfig.preset("small", chunk_rays=7)).eval()
+    rays = ray_training.future_rays(wall_window(gen, n_rays=40), "cpu")
+    chunked = render_rays(world, head, None, rays["origins"], rays["directions"], rays["times"])
+    head.cfg.chunk_rays = 1000
+    whole = render_rays(world, head, None, rays["origins"], rays["directions"], rays["times"])
+    torch.testing.assert_close(chunked, whole)
+    chunks = math.ceil(rays["depth"].shape[0] / 7)
+    assert len(world.decoded) == chunks + 1 and max(world.decoded[:chunks]) <= 7 * head.cfg.n_points
+
+
+def test_future_rays_and_per_sweep_picks(gen):
+    sample = wall_window(gen, n_rays=60)
+    rays = ray_training.future_rays(sample, "cpu")
+    assert (rays["sweep"] >= 1).all() and rays["sweep"].shape[0] == 50
+    torch.testing.assert_close(rays["directions"].norm(dim=1), torch.ones(50))
+    end = rays["origins"] + rays["directions"] * rays["depth"][:, None]
+    torch.testing.assert_close(end[:, 0], torch.full((50,), WALL_X))
+    pick = ray_training.pick_per_sweep(rays["sweep"], 4, np.random.default_rng(0))
+    counts = torch.bincount(rays["sweep"][pick])
+    assert counts[1:].tolist() == [4] * 5 and len(set(pick.tolist())) == 20
+
+
+def test_renderer_learns_depth_from_occupancy(gen):
+    """Trained on the wall world, the head's L1 falls well below that of predicting the mean depth."""
+    world = WallWorld()
+    windows = [wall_window(gen) for _ in range(4)]
+    # A narrow head over 12.6 m (the wall is at most ~9 m away) keeps the test fast.
+    head = RenderHead(RendererConfig.preset("small", n_points=64, width=16, conv_channels=(16, 8, 8),
+                                            rays_per_sweep=12, lr=3e-3))
+    torch.manual_seed(0)
+    losses = ray_training.fit_renderer(world, head, windows, steps=80, device="cpu", progress=False)
+    assert not world.scale.requires_grad  # the world model stays frozen
+    rays = ray_training.future_rays(wall_window(gen), "cpu")
+    pred = baselines.LearnedRendering(world, head)({"points": torch.zeros(1, 4)}, rays)
+    mean_l1 = float((rays["depth"] - rays["depth"].mean()).abs().mean())
+    assert float((pred - rays["depth"]).abs().mean()) < 0.4 * mean_l1, (losses[:3], losses[-3:])
+
+
+def test_threshold_and_expected_rendering_on_the_wall(gen):
+    world = WallWorld()
+    cfg = RendererConfig.preset("small")
+    rays = ray_training.future_rays(wall_window(gen, n_rays=30), "cpu")
+    sample = {"points": torch.zeros(1, 4)}
+    # Occupancy jumps from sigmoid(-8) to sigmoid(8) at the wall: the first sample past it is the hit.
+    expected = torch.ceil(rays["depth"] / cfg.step - 1e-4) * cfg.step
+    torch.testing.assert_close(baselines.ThresholdRendering(world, cfg, 0.9)(sample, rays), expected,
+                               atol=1e-4, rtol=0)
+    # sigmoid(-8) ~ 3e-4 before the wall pulls E[l] slightly short of the threshold depth.
+    torch.testing.assert_close(baselines.ExpectedDepthRendering(world, cfg)(sample, rays), expected,
+                               atol=0.1, rtol=0)
+
+
+def test_ray_objectives_hand_checked():
+    cfg = RendererConfig.preset("small", n_points=8, step=0.1, conv_channels=(4,), kernel=2)
+    logits = torch.full((1, 8), -30.0)
+    logits[0, 3] = 30.0  # occupied at sample 3, 0.3 m
+    inside = torch.ones(1, 8, dtype=torch.bool)
+    loss = ray_training.ray_objective("depth_rendering", logits, inside, torch.tensor([0.5]), cfg)
+    assert float(loss) == pytest.approx(0.2, abs=1e-6)
+    occ = torch.sigmoid(logits)
+    free = 1 - torch.cummax(occ, dim=1).values
+    visible = torch.tensor([[1.0, 1, 1, 1, 1, 0, 0, 0]])  # samples at 0, ..., 0.4 m lie before a 0.45 m return
+    loss = ray_training.ray_objective("free_space_rendering", logits, inside, torch.tensor([0.45]), cfg)
+    assert float(loss) == pytest.approx(float(F.binary_cross_entropy(free.clamp(1e-6, 1 - 1e-6), visible)))
+    assert float(loss) > 1.0  # samples 3 and 4 are called occupied but are visible
+    with pytest.raises(ValueError, match="'kind'"):
+        ray_training.ray_objective("nerf", logits, inside, torch.tensor([0.45]), cfg)
+
+
+def test_ray_objective_gradient_reaches_the_world_model(gen):
+    world = WallWorld()
+    cfg = RendererConfig.preset("small")
+    rays = ray_training.future_rays(wall_window(gen, n_rays=12), "cpu")
+    for kind in ray_training.RAY_OBJECTIVES:
+        world.zero_grad()
+        logits, inside = logits_along_rays(world, None, rays["origins"], rays["directions"], rays["times"], cfg)
+        ray_training.ray_objective(kind, logits, inside, rays["depth"] + 1.0, cfg).backward()
+        assert world.scale.grad is not None and math.isfinite(float(world.scale.grad))
+        assert float(world.scale.grad) != 0.0, kind
+
+
+def test_raytracing_first_hit_on_a_wall_of_points(device):
+    ys, zs = torch.meshgrid(torch.arange(-5.0, 5.0, 0.05), torch.arange(-1.0, 2.0, 0.05), indexing="ij")
+    wall = torch.stack([torch.full_like(ys, 10.05), ys, zs, torch.zeros_like(ys)], dim=-1).reshape(-1, 4)
+    rt = baselines.RayTracing(((-20.0, 20.0), (-20.0, 20.0), (-2.0, 4.0)), voxel=0.1, max_depth=50.0)
+    rays = {"origins": torch.tensor([[0.0, 0.0, 0.5], [0.0, 0.0, 0.5], [0.0, 0.0, 0.5]], device=device),
+            "directions": torch.tensor([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.96, 0.28, 0.0]], device=device)}
+    depth = rt({"points": wall.to(device)}, rays)
+    # The voxel [10.0, 10.1) holds the wall; the ray backwards hits nothing (max depth); the slanted ray
+    # enters the wall's voxel column at x = 10.0, 10 / 0.96 m along it.
+    torch.testing.assert_close(depth.cpu(), torch.tensor([10.0, 50.0, 10.0 / 0.96]), atol=1e-4, rtol=0)
+    assert rt.occupancy_grid(wall.to(device)).sum() == uno_ext.voxelize_scatter(
+        wall[:, :3].contiguous().to(device), torch.ones(wall.shape[0], 1, device=device),
+        torch.zeros(wall.shape[0], dtype=torch.int64, device=device), rt.lower, rt.voxel, rt.shape, 1)[1].gt(0).sum()
