@@ -34,5 +34,15 @@ from .render import render_depth  # noqa: E402
 from .sampler import sample_ray_queries  # noqa: E402
 from .voxelize import voxelize_scatter  # noqa: E402
 
-__all__ = ["build_info", "deformable_gather", "grid_raycast", "grid_raycast_first_hit", "grid_raycast_visibility",
-           "reference", "__version__", "render_depth", "sample_ray_queries", "voxelize_scatter"]
+__all__ = [
+    "__version__",
+    "build_info",
+    "deformable_gather",
+    "grid_raycast",
+    "grid_raycast_first_hit",
+    "grid_raycast_visibility",
+    "reference",
+    "render_depth",
+    "sample_ray_queries",
+    "voxelize_scatter",
+]
