@@ -8,7 +8,6 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-import uno_ext
 from uno.eval import baselines, ray_training
 from uno.model.renderer import (RendererConfig, RenderHead, in_roi, logits_along_rays, ray_queries,
                                 render_rays)
@@ -190,6 +189,6 @@ def test_raytracing_first_hit_on_a_wall_of_points(device):
     # The voxel [10.0, 10.1) holds the wall; the ray backwards hits nothing (max depth); the slanted ray
     # enters the wall's voxel column at x = 10.0, 10 / 0.96 m along it.
     torch.testing.assert_close(depth.cpu(), torch.tensor([10.0, 50.0, 10.0 / 0.96]), atol=1e-4, rtol=0)
-    assert rt.occupancy_grid(wall.to(device)).sum() == uno_ext.voxelize_scatter(
-        wall[:, :3].contiguous().to(device), torch.ones(wall.shape[0], 1, device=device),
-        torch.zeros(wall.shape[0], dtype=torch.int64, device=device), rt.lower, rt.voxel, rt.shape, 1)[1].gt(0).sum()
+    # The grid holds one voxel per distinct floor((p - lower) / voxel) of the wall points.
+    cells = torch.floor((wall[:, :3].double() - torch.tensor(rt.lower, dtype=torch.float64)) / 0.1)
+    assert int(rt.occupancy_grid(wall.to(device)).sum()) == torch.unique(cells, dim=0).shape[0]

@@ -86,7 +86,7 @@ def parser() -> argparse.ArgumentParser:
     e = sub.add_parser("eval", help="point cloud forecasting: UnO and the baselines -> results.md/json")
     e.add_argument("--checkpoint", required=True, help="a UnO training checkpoint (uno train / uno demo)")
     e.add_argument("--out", default="runs/eval", help="output folder")
-    e.add_argument("--renderer", default="small", help="renderer preset: paper or small")
+    e.add_argument("--renderer", help="renderer preset, paper or small (default: the model's preset)")
     e.add_argument("--renderer-steps", type=int, default=500, help="renderer training steps")
     e.add_argument("--windows", type=int, default=8, help="held-out windows evaluated (spread evenly)")
     e.add_argument("--ray-stride", type=int, default=5, help="score every n-th future ray")
@@ -96,7 +96,7 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--free-space", help="checkpoint of a Free-Space-Rendering world model")
     e.add_argument("--depth-rendering", help="checkpoint of a Depth-Rendering world model")
     e.add_argument("--train-baselines", action="store_true", help="train the baselines not given")
-    e.add_argument("overrides", nargs="*", metavar="section.key=value", help="overrides of the checkpoint config")
+    e.add_argument("overrides", nargs="*", metavar="section.key=value", help="checkpoint config overrides")
     e.set_defaults(func=evaluate)
 
     i = sub.add_parser("info", help="versions, native ops and devices, parameter counts")

@@ -60,16 +60,19 @@ def _world_model(name: str, cfg: TrainConfig, given: Optional[str], train: bool,
     return model
 
 
-def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: str = "small",
+def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: Optional[str] = None,
                   renderer_steps: int = 500, windows: int = 8, ray_stride: int = 5, mode: str = "evalkit",
                   baseline_checkpoints: Optional[Dict[str, str]] = None, train_baselines: bool = False,
                   eval_root: Optional[str] = None, progress: bool = True) -> Dict:
-    """Runs the benchmark; returns {method: summary} (see ``forecast.evaluate_forecasts``)."""
+    """Runs the benchmark; returns {method: summary} (see ``forecast.evaluate_forecasts``).
+
+    ``renderer`` is a ``RendererConfig`` preset name, by default the checkpoint's model preset.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cfg = _config_of(checkpoint, overrides)
     device = pick_device(cfg.run.device)
-    rcfg = RendererConfig.preset(renderer)
+    rcfg = RendererConfig.preset(renderer or cfg.model.preset)
     train_set = build_dataset(cfg.data, cfg.run.seed)
     if cfg.data.dataset == "synthetic":
         held_out = build_dataset(cfg.data, cfg.run.seed + HELD_OUT_SEED_OFFSET)

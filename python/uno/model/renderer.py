@@ -39,7 +39,8 @@ class RendererConfig:
                              f"{self.n_points}, {self.step}, {self.width}")
         if self.conv_length() < 1:
             raise ValueError(f"RendererConfig: n_points {self.n_points} is too short for "
-                             f"{len(self.conv_channels)} convolutions of kernel {self.kernel}, stride {self.stride}")
+                             f"{len(self.conv_channels)} convolutions of kernel {self.kernel}, "
+                             f"stride {self.stride}")
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "RendererConfig":
