@@ -18,7 +18,7 @@ import sys
 import torch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+sys.path.insert(0, str(ROOT / "tests"))
 
 import uno_ext  # noqa: E402
 from common import Table, copy_bandwidth, describe, parse_args, timeit  # noqa: E402

@@ -4,17 +4,13 @@ Paper preset: UnO (17.4 M parameters, x [-100, 150) x y [-100, 100) at 0.15625 m
 (2000 queries per ray every 0.1 m). One window's Z is encoded once; then ``--rays`` (times ``--scale``)
 horizontal rays from the sensor are rendered in chunks of ``chunk_rays``. Only in-ROI samples are decoded,
 so queries/s counts the decoded ones. Before timing, two chunk sizes must agree.
-Run: ``PYTHONPATH=python:. python bench/bench_renderer.py --device cuda``
+Run: ``python bench/bench_renderer.py --device cuda`` (after installing the package)
 """
 
 import math
-import sys
-from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(ROOT), str(ROOT / "python")]
 
 from common import parse_args, timeit  # noqa: E402
 from uno.model import ModelConfig, UnO  # noqa: E402

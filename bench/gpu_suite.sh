@@ -40,19 +40,26 @@ fi
 
 if has sanitizer && command -v compute-sanitizer >/dev/null; then
   echo "== compute-sanitizer" | tee -a "$OUT/sanitizer.txt"
-  for tool in memcheck racecheck; do
-    echo "-- $tool" | tee -a "$OUT/sanitizer.txt"
-    timeout 600 compute-sanitizer --tool "$tool" --error-exitcode 99 \
-      python -m pytest -q -p no:cacheprovider -k "cuda and not large and not 2_31 and not 2_pow_31 and not compile" \
-      "${TEST_PATHS[@]}" >> "$OUT/sanitizer.txt" 2>&1
+  # memcheck over every CUDA test; racecheck (slow) over the kernels that use shared memory (CUB
+  # block scans and sorts in the sampler and the bf16 scatter), on their CUDA-vs-CPU tests.
+  run_sanitizer() {
+    local tool=$1; shift
+    echo "-- $tool $*" | tee -a "$OUT/sanitizer.txt"
+    timeout 270 compute-sanitizer --tool "$tool" --error-exitcode 99 \
+      python -m pytest -q -p no:cacheprovider "$@" >> "$OUT/sanitizer.txt" 2>&1
     echo "$tool exit code $?" | tee -a "$OUT/sanitizer.txt"
-    grep -E "ERROR SUMMARY|RACECHECK SUMMARY|passed|failed" "$OUT/sanitizer.txt" | tail -3
-  done
+    grep -E "ERROR SUMMARY|RACECHECK SUMMARY|passed|failed" "$OUT/sanitizer.txt" | tail -2
+  }
+  run_sanitizer memcheck -k "cuda and not large and not 2_31 and not 2_pow_31 and not compile" \
+    "${TEST_PATHS[@]}"
+  run_sanitizer racecheck -k "cuda_matches_cpu or cuda_agrees_with_cpu" \
+    "$REPO/tests/test_voxelize.py" "$REPO/tests/test_sampler.py"
 fi
 
 if has bench; then
   echo "== benchmarks"
-  for b in "$REPO"/bench/bench_*.py; do
+  for op in voxelize sampler gather render raycast renderer; do
+    b="$REPO/bench/bench_$op.py"
     echo "" >> "$RES"; echo "## $(basename "$b")" >> "$RES"
     timeout 300 python "$b" --device cuda --markdown 2>&1 | tee -a "$RES"
   done
