@@ -7,6 +7,7 @@ warm-up), reporting peak GPU memory. Usage: ``python bench/gpu_train_step.py [--
 
 import argparse
 import time
+from dataclasses import replace
 
 import torch
 import torch.nn.functional as F
@@ -24,7 +25,8 @@ def main() -> None:
     dev = torch.device("cuda")
 
     t0 = time.perf_counter()
-    data = SyntheticDataset(SyntheticConfig.preset("paper"))
+    cfg = SyntheticConfig.preset("paper")  # the AV2-like rig, ~100k points per sweep
+    data = SyntheticDataset(replace(cfg, logs=1, world=replace(cfg.world, duration_s=8.0)))
     batch = collate_windows([data[0]])
     print(f"window: {batch['points'].shape[0]} history points, {batch['rays_point'].shape[0]} rays "
           f"({time.perf_counter() - t0:.1f} s to generate)")
