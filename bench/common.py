@@ -62,7 +62,8 @@ class Table:
     def add(self, op: str, size: str, ours_s: float, ref_s: Optional[float],
             bytes_moved: Optional[float] = None, note: str = "") -> None:
         ratio = f"{ref_s / ours_s:.1f}x" if ref_s else "-"
-        gbs = f"{bytes_moved / ours_s / 1e9:.0f}" if bytes_moved else "-"
+        rate = bytes_moved / ours_s / 1e9 if bytes_moved else None
+        gbs = "-" if rate is None else (f"{rate:.0f}" if rate >= 10 else f"{rate:.2f}")
         frac = f"{100 * bytes_moved / ours_s / self.peak:.0f}%" if bytes_moved and self.peak else "-"
         ref = f"{ref_s * 1e3:.3f}" if ref_s else "-"
         self.rows.append([op, size, f"{ours_s * 1e3:.3f}", ref, ratio, gbs, frac, note])

@@ -50,7 +50,7 @@ def grid_sample_gather(value, loc, weight=None):
     B, H, W, C = value.shape
     scale = torch.tensor([2.0 / W, 2.0 / H], dtype=loc.dtype, device=loc.device)
     grid = (loc * scale - 1).to(value.dtype)
-    samples = F.grid_sample(value.permute(0, 3, 1, 2), grid, mode="bilinear",
+    samples = F.grid_sample(value.permute(0, 3, 1, 2).contiguous(), grid, mode="bilinear",
                             padding_mode="zeros", align_corners=False)  # [B, C, Q, K]
     if weight is not None:
         samples = samples * weight[:, None].to(samples.dtype)
