@@ -4,6 +4,7 @@
 # paper-preset training step. Results go to $OUT (default bench/out): results.md (tables),
 # tests.txt, sanitizer.txt, build.txt.
 #   usage: bash bench/gpu_suite.sh [STAGE ...]   stages: build tests sanitizer bench train (default: all)
+#   (sanitizer = memcheck + racecheck; racecheck alone is a stage too)
 #   TESTS="tests/test_gather.py ..." narrows the test stage.
 set -uo pipefail
 REPO=$(cd "$(dirname "$0")/.." && pwd)
@@ -38,7 +39,7 @@ if has tests; then
     | tee "$OUT/tests.txt" | tail -40
 fi
 
-if has sanitizer && command -v compute-sanitizer >/dev/null; then
+if (has sanitizer || has racecheck) && command -v compute-sanitizer >/dev/null; then
   echo "== compute-sanitizer" | tee -a "$OUT/sanitizer.txt"
   # memcheck over every CUDA test; racecheck (slow) over the kernels that use shared memory (CUB
   # block scans and sorts in the sampler and the bf16 scatter), on their CUDA-vs-CPU tests.
@@ -50,7 +51,7 @@ if has sanitizer && command -v compute-sanitizer >/dev/null; then
     echo "$tool exit code $?" | tee -a "$OUT/sanitizer.txt"
     grep -E "ERROR SUMMARY|RACECHECK SUMMARY|passed|failed" "$OUT/sanitizer.txt" | tail -2
   }
-  run_sanitizer memcheck -k "cuda and not large and not 2_31 and not 2_pow_31 and not compile" \
+  has sanitizer && run_sanitizer memcheck -k "cuda and not large and not 2_31 and not 2_pow_31 and not compile" \
     "${TEST_PATHS[@]}"
   run_sanitizer racecheck -k "cuda_matches_cpu or cuda_agrees_with_cpu" \
     "$REPO/tests/test_voxelize.py" "$REPO/tests/test_sampler.py"
