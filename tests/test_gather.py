@@ -48,13 +48,16 @@ def make_inputs(B=2, H=5, W=7, C=8, Q=11, K=3, dtype=torch.float32, loc_dtype=to
 def grid_sample_gather(value, loc, weight=None):
     """The same op through F.grid_sample (the straightforward PyTorch version)."""
     B, H, W, C = value.shape
+    # torch's CPU grid_sample corrupted memory on bfloat16 maps and crashed on channels-last views
+    # (torch 2.13): on the CPU it samples a contiguous float32 copy instead.
+    dtype = torch.float32 if value.device.type == "cpu" and value.element_size() < 4 else value.dtype
     scale = torch.tensor([2.0 / W, 2.0 / H], dtype=loc.dtype, device=loc.device)
-    grid = (loc * scale - 1).to(value.dtype)
-    samples = F.grid_sample(value.permute(0, 3, 1, 2).contiguous(), grid, mode="bilinear",
+    grid = (loc * scale - 1).to(dtype)
+    samples = F.grid_sample(value.permute(0, 3, 1, 2).to(dtype).contiguous(), grid, mode="bilinear",
                             padding_mode="zeros", align_corners=False)  # [B, C, Q, K]
     if weight is not None:
         samples = samples * weight[:, None].to(samples.dtype)
-    return samples.sum(3).transpose(1, 2)
+    return samples.sum(3).transpose(1, 2).to(value.dtype)
 
 
 def output_and_grads(fn, value, loc, weight, grad_out):
