@@ -5,7 +5,7 @@
 # tests.txt, sanitizer.txt, build.txt.
 #   usage: bash bench/gpu_suite.sh [STAGE ...]   stages: build tests sanitizer bench train (default: all)
 #   (sanitizer = memcheck + racecheck; racecheck alone is a stage too)
-#   TESTS="tests/test_gather.py ..." narrows the test stage.
+#   TESTS="tests/test_gather.py ..." narrows the test stage; BENCHES="gather render" the bench stage.
 set -uo pipefail
 REPO=$(cd "$(dirname "$0")/.." && pwd)
 OUT=${OUT:-$REPO/bench/out}
@@ -59,7 +59,7 @@ fi
 
 if has bench; then
   echo "== benchmarks"
-  for op in voxelize sampler gather render raycast renderer; do
+  for op in ${BENCHES:-voxelize sampler gather render raycast renderer}; do
     b="$REPO/bench/bench_$op.py"
     echo "" >> "$RES"; echo "## $(basename "$b")" >> "$RES"
     timeout 300 python "$b" --device cuda --markdown 2>&1 | tee -a "$RES"
