@@ -21,6 +21,15 @@
 
 namespace uno {
 
+// std::isfinite is host-only; device code has the CUDA builtin.
+UNO_HD bool is_finite(double x) {
+#if defined(__CUDA_ARCH__)
+  return isfinite(x);
+#else
+  return std::isfinite(x);
+#endif
+}
+
 #define UNO_CHECK_ARG(cond, op, name, ...) \
   TORCH_CHECK((cond), op, ": argument '", name, "' ", __VA_ARGS__)
 

@@ -80,14 +80,6 @@ UNO_HD double sqrt_rn(double a) {
 #endif
 }
 
-UNO_HD bool is_finite(double x) {
-#if defined(__CUDA_ARCH__)
-  return isfinite(x);
-#else
-  return std::isfinite(x);
-#endif
-}
-
 UNO_HD bool all_finite(const double p[3]) {
   return is_finite(p[0]) && is_finite(p[1]) && is_finite(p[2]);
 }

@@ -94,14 +94,6 @@ struct Segments {
   double length;  // |p - s| when eligible for either set
 };
 
-UNO_HD bool is_finite(double x) {
-#if defined(__CUDA_ARCH__)
-  return isfinite(x);
-#else
-  return std::isfinite(x);
-#endif
-}
-
 // |d|^2 rounded the same on host and device (no fused multiply-add), so that CPU and CUDA weigh
 // every ray identically and differ only in the order of the prefix sums.
 UNO_HD double squared_norm(double dx, double dy, double dz) {
