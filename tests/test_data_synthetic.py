@@ -9,8 +9,9 @@ import torch
 
 from uno.data import SyntheticConfig, SyntheticDataset, SyntheticWorld, pseudo_labels
 from uno.data.stats import scene_statistics
-from uno.data.synthetic.agents import MOVING_SPEED
+from uno.data.synthetic.agents import EGO_SIZE, MOVING_SPEED, footprints_overlap
 from uno.data.synthetic.config import LidarConfig
+from uno.data.synthetic.lidar import GROUND
 from uno.data.synthetic.primitives import (BOX, CYLINDER, SPHEROID, inside, planar_hits, posed,
                                            prism_beam_hits, spheroid_beam_hits)
 
@@ -112,6 +113,51 @@ def test_analytic_hits_match_ray_marching(kind, gen):
     assert (np.isfinite(d) != hit).sum() <= 1  # a grazing ray may slip between 2 mm steps
     both = hit & np.isfinite(d)
     np.testing.assert_allclose(d[both], marched[both], atol=2.5e-3)
+
+
+def test_footprints_overlap_matches_point_sampling(gen):
+    rng = np.random.default_rng(gen.initial_seed())
+    n = 300
+    a = (np.zeros(n), np.zeros(n), rng.uniform(-3, 3, n), rng.uniform(0.5, 6, n), rng.uniform(0.5, 3, n))
+    b = (rng.uniform(-5, 5, n), rng.uniform(-4, 4, n), rng.uniform(-3, 3, n), rng.uniform(0.5, 6, n),
+         rng.uniform(0.5, 3, n))
+    margin = 0.3
+    got = footprints_overlap(a, b, margin)
+    # Brute force: a dense grid over rectangle a, tested inside b grown by the margin.
+    u = np.linspace(-0.5, 0.5, 161)
+    gu, gv = (g.ravel() for g in np.meshgrid(u, u))
+    want = np.zeros(n, bool)
+    for i in range(n):
+        ca, sa = np.cos(a[2][i]), np.sin(a[2][i])
+        px, py = ca * gu * a[3][i] - sa * gv * a[4][i], sa * gu * a[3][i] + ca * gv * a[4][i]
+        cb, sb = np.cos(b[2][i]), np.sin(b[2][i])
+        dx, dy = px - b[0][i], py - b[1][i]
+        want[i] = ((np.abs(cb * dx + sb * dy) <= b[3][i] / 2 + margin)
+                   & (np.abs(-sb * dx + cb * dy) <= b[4][i] / 2 + margin)).any()
+    assert 0.2 < want.mean() < 0.8
+    assert (got != want).sum() <= 2  # a grid can miss a corner grazing the other rectangle
+
+
+# Logs where a lane changer or a crossing pedestrian once went through the ego, its sensors inside
+# them: sweeps of a few thousand points without ground (10000: the demo's held-out window 29), or
+# none at all (8).
+@pytest.mark.parametrize("seed", [8, 11, 10000])
+def test_no_agent_drives_through_the_ego(seed):
+    world = SyntheticWorld(seed, SyntheticConfig.preset("small"))
+    # The oracle is free everywhere inside the ego car, at every trajectory sample.
+    t = np.arange(0.0, world.config.world.duration_s, world.agents.dt)
+    ex, ey, eyaw = world.ego.pose(np.zeros(len(t), np.int64), t)
+    u = np.linspace(-0.5, 0.5, 9)
+    gx, gy, gz = (g.ravel() for g in np.meshgrid(u * EGO_SIZE[0], u * EGO_SIZE[1], [0.3, 0.9, 1.5]))
+    c, s = np.cos(eyaw)[:, None], np.sin(eyaw)[:, None]
+    xyz = np.stack([ex[:, None] + c * gx - s * gy, ey[:, None] + s * gx + c * gy,
+                    np.broadcast_to(gz, (len(t), len(gz)))], -1).reshape(-1, 3)
+    assert not world.occupancy(xyz, np.repeat(t, len(gx))).any()
+    # So the LiDAR, never inside a solid, sees the ground in every sweep.
+    sweeps = [world.sweep(k) for k in range(world.n_sweeps)]
+    counts = np.array([len(sweep) for sweep, _ in sweeps])
+    assert counts.min() > 0.8 * np.median(counts)
+    assert min((label == GROUND).mean() for _, label in sweeps) > 0.1
 
 
 def test_scenes_are_busy():

@@ -20,6 +20,8 @@ from .roads import Road, clear_of_other_roads
 CLASS_NAMES = ("car", "truck", "bus", "pedestrian", "cyclist")
 CAR, TRUCK, BUS, PEDESTRIAN, CYCLIST = range(len(CLASS_NAMES))
 MOVING_SPEED = 0.5  # m/s: an agent faster than this is "moving"
+EGO_SIZE = (4.8, 1.9, 1.6)  # length, width, height of the ego car, metres
+EGO_CLEARANCE_M = 0.5  # no agent comes closer than this to the ego's footprint
 
 
 def sample_size(cls: int, rng: np.random.Generator) -> Tuple[float, float, float]:
@@ -191,7 +193,7 @@ def make_agents(roads: List[Road], cfg: WorldConfig, rng: np.random.Generator):
     ego_path = lane_path(main, 1, main.lane_offset(ego_lane))
     ego_v = speed_profile(rng.choice(["keep", "accelerate"]), rng.uniform(*cfg.ego_speed), t, rng)
     ego_s0 = rng.uniform(0.2, 0.3) * ego_path.length
-    agents.append(_Agent(CAR, (4.8, 1.9, 1.6), ego_path, _arclength(ego_s0, ego_v, cfg.trajectory_dt_s),
+    agents.append(_Agent(CAR, EGO_SIZE, ego_path, _arclength(ego_s0, ego_v, cfg.trajectory_dt_s),
                          ego_group, is_ego=True))
 
     for ri, road in enumerate(roads):
@@ -238,11 +240,38 @@ def make_agents(roads: List[Road], cfg: WorldConfig, rng: np.random.Generator):
     _follow(agents)
     agents += _parked(roads, cfg, rng, len(t))
     ego = [a for a in agents if a.is_ego]
-    others = [a for a in agents if not a.is_ego]
+    # Lane changers, turners and crossing pedestrians follow no one: drop those that would drive
+    # through the ego, whose LiDAR would then sit inside them and see almost nothing.
+    others = [a for a in agents if not a.is_ego and not _ever_overlaps(a, ego[0], EGO_CLEARANCE_M)]
     parts = Primitives.from_rows([row for i, a in enumerate(others)
                                   for row in agent_parts(a.cls, a.size, i)])
     return (np.array([a.cls for a in others], np.int64), np.array([a.size for a in others]), parts,
             _trajectories(others, cfg.trajectory_dt_s), _trajectories(ego, cfg.trajectory_dt_s))
+
+
+def footprints_overlap(a, b, margin: float = 0.0) -> np.ndarray:
+    """bool [...]: do the planar rectangles a and b overlap once b grows by ``margin`` on each side?
+
+    a, b: (x, y, yaw, length, width) tuples of broadcastable arrays (metres, radians). Separating
+    axis test on the four edge normals, exact for rectangles.
+    """
+    boxes = [(np.asarray(h, np.float64), np.asarray(l) / 2 + m, np.asarray(w) / 2 + m)
+             for (_, _, h, l, w), m in ((a, 0.0), (b, margin))]
+    dx, dy = np.asarray(b[0]) - a[0], np.asarray(b[1]) - a[1]
+    separated = np.zeros(np.broadcast(dx, dy, boxes[0][0], boxes[1][0]).shape, bool)
+    for heading, _, _ in boxes:
+        for normal in (heading, heading + np.pi / 2):
+            nx, ny = np.cos(normal), np.sin(normal)
+            reach = sum(hl * np.abs(np.cos(h) * nx + np.sin(h) * ny) + hw * np.abs(np.cos(h) * ny - np.sin(h) * nx)
+                        for h, hl, hw in boxes)
+            separated |= np.abs(dx * nx + dy * ny) > reach
+    return ~separated
+
+
+def _ever_overlaps(agent: _Agent, ego: _Agent, margin: float) -> bool:
+    """Does ``agent``'s footprint come within ``margin`` of the ego's at any trajectory sample?"""
+    pose = lambda a: (*a.path.sample(a.s), a.size[0], a.size[1])  # noqa: E731
+    return bool(footprints_overlap(pose(agent), pose(ego), margin).any())
 
 
 def _turn(roads: List[Road], path: Path, s0: float, direction: int, rng) -> Path:
