@@ -70,11 +70,12 @@ def test_demo_writes_checkpoint_logs_pictures_and_score(tmp_path, capsys):
     finally:
         torch.set_num_threads(threads)
     out = capsys.readouterr().out
-    assert "persistence" in out and "on moving objects the model" in out
+    assert "persistence" in out and "on moving objects the model" in out and "held-out protocol" in out
     names = {p.name for p in tmp_path.iterdir()}
     assert {"checkpoint.pt", "tb", "forecast_0.png", "forecast_1.png", "score.json"} <= names
     score = json.loads((tmp_path / "score.json").read_text())
     for method in ("model", "persistence"):
         for subset in ("all", "moving"):
             assert 0.0 <= score[method][subset]["ap"] <= 1.0
+            assert 0.0 <= score[method][subset]["ap_forecast"] <= 1.0
             assert score[method][subset]["queries"] > 0

@@ -160,6 +160,19 @@ def test_no_agent_drives_through_the_ego(seed):
     assert min((label == GROUND).mean() for _, label in sweeps) > 0.1
 
 
+def test_cached_sweeps_equal_fresh_renders():
+    cfg = SyntheticConfig.preset("small")
+    assert cfg.cache_sweeps
+    cached = SyntheticWorld(5, cfg)
+    first = cached.sweep(7)
+    assert cached.sweep(7) is first
+    fresh = SyntheticWorld(5, replace(cfg, cache_sweeps=False))
+    again = fresh.sweep(7)
+    assert fresh.sweep(7) is not again
+    np.testing.assert_array_equal(first[0].points, again[0].points)
+    np.testing.assert_array_equal(first[1], again[1])
+
+
 def test_scenes_are_busy():
     stats = [scene_statistics(seed, SyntheticConfig(), every_s=5.0) for seed in (11, 12, 13)]
     assert np.mean([s["moving_agents_50m"] for s in stats]) >= 20

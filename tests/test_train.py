@@ -266,11 +266,30 @@ def test_rays_leaving_the_roi_end_at_its_edge_and_lose_their_positive(gen):
                            [48.0, 0.0, -1.6],    # leaves through x = 24 half-way
                            [-19.0, -38.0, 1.5],  # leaves through y = -20 (u = 0.55) before x = -16 (0.85)
                            [0.0, 30.0, 1.6]])    # straight along +y, parallel to the x slabs
-    clipped, pos = clip_rays_to_roi(origins, points, torch.ones(4, dtype=torch.bool), roi)
+    starts, clipped, pos = clip_rays_to_roi(origins, points, torch.ones(4, dtype=torch.bool), roi)
     expected = torch.tensor([[10.0, 5.0, 0.0], [24.0, 0.0, 0.0], [1 - 0.55 * 20, -20.0, 1.5],
                              [0.0, 20.0, 1.6]])
     torch.testing.assert_close(clipped, expected)
+    assert torch.equal(starts, origins)
     assert pos.tolist() == [True, False, False, False]
     inside = torch.rand(50, 3, generator=gen) * 10 - 5
-    same, pos = clip_rays_to_roi(torch.zeros(50, 3), inside, torch.rand(50, generator=gen) < 0.5, roi)
-    assert torch.equal(same, inside)
+    starts, same, pos_in = clip_rays_to_roi(torch.rand(50, 3, generator=gen), inside, torch.ones(50, dtype=torch.bool), roi)
+    assert torch.equal(same, inside) and pos_in.all()
+
+
+def test_rays_from_a_sensor_outside_the_roi_start_at_its_edge():
+    from uno.train.rays import clip_rays_to_roi
+
+    # Within 3 s the ego drives out of a small ROI: its future rays start beyond x = 24.
+    roi = ((-16.0, 24.0), (-20.0, 20.0))
+    origins = torch.tensor([[30.0, 0.0, 1.6], [30.0, 0.0, 1.6], [30.0, 0.0, 1.6], [30.0, 0.0, 1.6]])
+    points = torch.tensor([[10.0, 4.0, 0.0],    # enters through x = 24 (u = 0.3), return inside
+                           [-30.0, 0.0, 1.6],   # crosses the whole ROI: x = 24 (u = 0.1) to -16 (0.766..)
+                           [50.0, 0.0, 0.0],    # looks forward, away from the ROI
+                           [26.0, 30.0, 1.6]])  # sideways, never inside
+    pos = torch.ones(4, dtype=torch.bool)
+    starts, ends, pos = clip_rays_to_roi(origins, points, pos, roi)
+    torch.testing.assert_close(starts[:2], torch.tensor([[24.0, 1.2, 1.12], [24.0, 0.0, 1.6]]))
+    torch.testing.assert_close(ends[:2], torch.tensor([[10.0, 4.0, 0.0], [-16.0, 0.0, 1.6]]))
+    assert torch.equal(starts[2:], ends[2:])  # zero length: the sampler never draws them
+    assert pos.tolist() == [True, False, False, False]

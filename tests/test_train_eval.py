@@ -96,6 +96,7 @@ def test_evaluate_scores_a_forecaster_above_persistence_on_the_moving_disc():
     assert model["moving"]["ap"] > 0.95
     assert persistence["moving"]["ap_at"][3.0] < 0.5  # the disc has left its last-seen place
     assert persistence["moving"]["ap"] < model["moving"]["ap"]
+    assert persistence["moving"]["ap_forecast"] < 0.5 < 0.95 < model["moving"]["ap_forecast"]
     assert model["all"]["queries"] == 2 * 4 * 3000
     assert 0 < model["moving"]["occupied"] < 1
     table = format_results(results)

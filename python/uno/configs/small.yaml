@@ -8,7 +8,7 @@ data:
   num_workers: 1  # window rendering overlaps the model's step
   options:  # the small synthetic rig and logs, with the paper's 3 s horizon (future sweeps every 0.5 s)
     preset: small
-    logs: 2
+    logs: 8  # 352 windows: with 2 logs (88) the model learned those streets, not traffic
     window: {history: 3, interval_s: 0.3, horizon_s: 3.0, future_stride: 5}
 loss:
   mode: balanced
@@ -18,8 +18,8 @@ loss:
 optim:
   lr: 8.0e-4
   warmup_start_lr: 8.0e-5
-  warmup_steps: 28
-  total_steps: 1400
+  warmup_steps: 22
+  total_steps: 1100  # ~4-5 min on 2 CPU cores
   weight_decay: 1.0e-4
   grad_clip: 1.0
 run:

@@ -1,15 +1,22 @@
 """Held-out 4D occupancy score against the synthetic world's exact oracle (the demo's score).
 
-Query points are drawn where the held-out window's LiDAR looks at t = 0, 1, 2, 3 s after the newest
-history sweep: uniformly along the rays of the sweep emitted at that time (from the sensor to 1 m
-behind the return, inside the model's ROI), at the ray's emission time. Like the paper's occupancy
-protocol, this leaves out space no sensor sees (building interiors, occluded areas), where neither a
-model trained on rays nor the baseline can know anything. The oracle labels every point; subset
-``moving`` keeps the points that lie in a moving agent's box at one of the evaluation times (so a
-point is positive where the agent is at its time and negative where it was or will be).
+Protocol, in the spirit of the paper's geometric 4D occupancy evaluation (visible space only, exact
+labels, every method scored on the same points):
 
-Two predictors are scored by average precision: the trained model, and **persistence**, "the world
-stays as the last sweep shows it": a point is occupied iff its voxel holds a point of the current sweep.
+- Times: t = 0, 1, 2, 3 s after the newest history sweep (0 s is the present, the rest forecasts).
+- Queries: where the held-out window's LiDAR looks at each time: uniformly along rays of the held-out
+  sweep emitted in [t, t + 0.1 s), drawn uniformly, each from the sensor to 0.2 m behind its return
+  (the paper's 0.2 m visibility voxel), clipped to the model's ROI, at the ray's emission time. Space
+  no sensor sees (behind surfaces, inside buildings) is left out: neither a model trained on rays nor
+  the baseline can know it.
+- Labels: the exact oracle occ(x, y, z, t) of the very solids the LiDAR saw (ground included).
+- Subsets: ``all``, and ``moving``: the points inside a moving agent's box (speed > 0.5 m/s) at any
+  of the evaluation times, so a point is positive where the agent is at its time and negative where
+  it was or will be; that is where forecasting matters.
+- Score: average precision, pooled over times and at each time.
+
+Two predictors are scored: the trained model, and **persistence**, "the world stays as the last sweep
+shows it": a point is occupied iff its 0.2 m voxel holds a point of the newest sweep.
 """
 
 from dataclasses import dataclass
@@ -26,8 +33,8 @@ class OccupancyEvalConfig:
     times: Tuple[float, ...] = (0.0, 1.0, 2.0, 3.0)  # seconds after the newest history sweep
     queries_per_time: int = 50_000  # per window and time
     sweep_duration: float = 0.1  # s: rays emitted in [t, t + this) belong to the sweep at t
-    behind_return: float = 1.0  # m: queries reach this far past each return (into the object)
-    voxel: float = 0.4  # persistence voxel side, metres
+    behind_return: float = 0.2  # m: queries reach this far past each return (its visible surface)
+    voxel: float = 0.2  # persistence voxel side, metres
     current_sweep_after: float = -0.05  # points with t > this (s) belong to the newest sweep (t = 0)
     chunk: int = 65_536  # queries per decoder call
 
@@ -60,14 +67,17 @@ def draw_queries(dataset, index: int, sample: Dict, roi, cfg: OccupancyEvalConfi
     ``sample`` is ``dataset[index]``; ``roi`` is ((x_lo, x_hi), (y_lo, y_hi)) in metres. Returns
     ``{"queries" [N, 4], "occupied" [N] bool, "subset": {"all", "moving": [N] bool}}``.
     """
-    origins, points, times = sample["rays_origin"], sample["rays_point"], sample["rays_time"]
-    clipped, _ = clip_rays_to_roi(origins, points, torch.ones(len(points), dtype=torch.bool), roi)
+    points, times = sample["rays_point"], sample["rays_time"]
+    origins, clipped, _ = clip_rays_to_roi(sample["rays_origin"], points,
+                                           torch.ones(len(points), dtype=torch.bool), roi)
     reaches = torch.where((clipped == points).all(1), cfg.behind_return, 0.0)  # stop at the ROI edge
+    in_roi = (clipped - origins).norm(dim=1) > 0
     queries = []
     for t in cfg.times:
-        rays = torch.nonzero((times >= t) & (times < t + cfg.sweep_duration)).flatten()
+        rays = torch.nonzero((times >= t) & (times < t + cfg.sweep_duration) & in_roi).flatten()
         if len(rays) == 0:
-            raise ValueError(f"window {index} has no rays emitted in [{t}, {t + cfg.sweep_duration}) s")
+            raise ValueError(f"window {index} has no rays in the ROI emitted in [{t}, "
+                             f"{t + cfg.sweep_duration}) s")
         pick = rays[torch.randint(len(rays), (cfg.queries_per_time,), generator=gen)]
         direction = clipped[pick] - origins[pick]
         length = direction.norm(dim=1, keepdim=True).clamp(min=1e-6)
@@ -118,8 +128,10 @@ def evaluate(model, dataset, indices: Sequence[int], roi, cfg: OccupancyEvalConf
              device: torch.device = torch.device("cpu"), seed: int = 0) -> Dict:
     """AP of the model and of persistence on the windows ``indices`` of a dataset with an oracle.
 
-    Returns ``{method: {subset: {"ap": pooled over times, "ap_at": {t: ap}, "queries": n,
-    "occupied": fraction}}}`` for methods ``model`` and ``persistence``, subsets ``all`` and ``moving``.
+    Returns ``{method: {subset: {"ap": pooled over times, "ap_forecast": pooled over times > 0,
+    "ap_at": {t: ap}, "queries": n, "occupied": fraction}}}`` for methods ``model`` and
+    ``persistence``, subsets ``all`` and ``moving``. ``ap_forecast`` is the paper's choice (future
+    times only): at t = 0 persistence replays the very sweep whose rays the queries lie on.
     """
     gen = torch.Generator().manual_seed(seed)
     was_training = model.training
@@ -145,6 +157,7 @@ def evaluate(model, dataset, indices: Sequence[int], roi, cfg: OccupancyEvalConf
             scores, labels, times = cat[method][keep], cat["occupied"][keep], cat["t"][keep]
             results[method][name] = {
                 "ap": average_precision(scores, labels),
+                "ap_forecast": average_precision(scores[times > 0], labels[times > 0]),
                 "ap_at": {t: average_precision(scores[times == t], labels[times == t]) for t in cfg.times},
                 "queries": int(keep.sum()),
                 "occupied": float(labels.mean()) if len(labels) else float("nan"),
@@ -161,12 +174,12 @@ def _time_bucket(t: torch.Tensor, cfg: OccupancyEvalConfig) -> torch.Tensor:
 def format_results(results: Dict) -> str:
     """A plain-text table: one row per method and subset, AP pooled and at each time."""
     times = list(next(iter(results.values()))["all"]["ap_at"])
-    head = f"{'method':12s} {'queries':9s} {'n':>8s} {'occ.':>6s} {'AP':>6s} " + \
+    head = f"{'method':12s} {'queries':9s} {'n':>8s} {'occ.':>6s} {'AP':>6s} {'AP t>0':>7s} " + \
         " ".join(f"{'t=' + format(t, 'g') + 's':>7s}" for t in times)
     rows = [head, "-" * len(head)]
     for name in ("all", "moving"):
         for method, per_subset in results.items():
             r = per_subset[name]
             rows.append(f"{method:12s} {name:9s} {r['queries']:8d} {r['occupied']:6.3f} {r['ap']:6.3f} "
-                        + " ".join(f"{r['ap_at'][t]:7.3f}" for t in times))
+                        f"{r['ap_forecast']:7.3f} " + " ".join(f"{r['ap_at'][t]:7.3f}" for t in times))
     return "\n".join(rows)

@@ -72,7 +72,7 @@ class PseudoLabelBatch:
         queries, labels = [], []
         for sample, seed in zip(samples, seeds):
             rays = {k: v.to(device, non_blocking=True) for k, v in sample.items() if k.startswith("rays_")}
-            rays["rays_point"], rays["rays_pos_mask"] = clip_rays_to_roi(
+            rays["rays_origin"], rays["rays_point"], rays["rays_pos_mask"] = clip_rays_to_roi(
                 rays["rays_origin"], rays["rays_point"], rays["rays_pos_mask"], self.roi)
             q, y = pseudo_labels(rays, self.loss.n_pos, self.loss.n_neg, delta=self.loss.delta,
                                  seed=seed, mode=self.loss.mode)

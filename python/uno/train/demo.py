@@ -18,7 +18,7 @@ from .build import build_dataset, build_trainer
 from .config import load_config
 
 HELD_OUT_SEED_OFFSET = 10_000  # held-out logs come from seeds no training log uses
-HELD_OUT_WINDOWS = 4
+HELD_OUT_WINDOWS = 8
 PICTURES = 2
 PICTURE_HEIGHTS = (0.5, 1.0, 1.5)  # metres above the ego frame's ground, where road users are
 
@@ -53,14 +53,32 @@ def run_demo(out_dir, steps: Optional[int] = None, overrides: Sequence[str] = ()
     for k, index in enumerate(indices[:PICTURES]):
         _picture(out / f"forecast_{k}.png", model, held_out, index, roi, eval_cfg, trainer.device)
 
+    print(_protocol(eval_cfg, len(indices), cfg.data.options.get("logs")))
     print(format_results(results))
-    moving = {m: results[m]["moving"]["ap"] for m in results}
-    verdict = "beats" if moving["model"] > moving["persistence"] else "does NOT beat"
-    print(f"on moving objects the model {verdict} persistence: AP {moving['model']:.3f} vs "
-          f"{moving['persistence']:.3f}")
+    print(_verdict(results, eval_cfg.times))
     print(f"outputs in {out}: checkpoint.pt, tb/, forecast_*.png, score.json "
           f"({time.perf_counter() - start:.0f} s)")
     return results
+
+
+def _protocol(eval_cfg: OccupancyEvalConfig, windows: int, logs) -> str:
+    """The evaluation protocol in words (see ``uno.eval.occupancy``)."""
+    times = ", ".join(format(t, "g") for t in eval_cfg.times)
+    return (f"held-out protocol: {windows} windows of {logs} synthetic logs no training log uses; at "
+            f"t = {times} s,\n  {eval_cfg.queries_per_time} queries per window uniformly along the rays of "
+            f"the held-out sweep at t\n  (sensor to {eval_cfg.behind_return:g} m behind the return, inside the "
+            f"ROI), labelled by the exact oracle;\n  'moving': inside a moving agent's box at one of those "
+            f"times; 'AP t>0': pooled over the forecasts;\n  persistence: the {eval_cfg.voxel:g} m voxels of "
+            f"the newest sweep stay occupied")
+
+
+def _verdict(results: dict, times) -> str:
+    """Model against persistence on moving objects: the forecasts pooled, then each time."""
+    model, persistence = results["model"]["moving"], results["persistence"]["moving"]
+    wins = model["ap_forecast"] > persistence["ap_forecast"]
+    per_time = ", ".join(f"t={t:g}s {model['ap_at'][t]:.3f} vs {persistence['ap_at'][t]:.3f}" for t in times)
+    return (f"on moving objects the model {'beats' if wins else 'does NOT beat'} persistence: forecast AP "
+            f"{model['ap_forecast']:.3f} vs {persistence['ap_forecast']:.3f} ({per_time})")
 
 
 def _spread(n: int, k: int) -> list:

@@ -72,13 +72,18 @@ class WorldConfig:
 
 @dataclass
 class SyntheticConfig:
-    """Several logs of the synthetic world (log i uses seed ``seed + i``) and their windows."""
+    """Several logs of the synthetic world (log i uses seed ``seed + i``) and their windows.
+
+    cache_sweeps: keep every rendered sweep in memory (each window re-reads about ten sweeps, and
+    rendering is most of a window's cost; the small preset's logs take ~30 MB each).
+    """
 
     world: WorldConfig = field(default_factory=WorldConfig)
     lidar: LidarConfig = field(default_factory=LidarConfig)
     window: WindowConfig = field(default_factory=lambda: WindowConfig.preset("synthetic"))
     logs: int = 4
     seed: int = 0
+    cache_sweeps: bool = False
 
     @classmethod
     def preset(cls, name: str) -> "SyntheticConfig":
@@ -89,5 +94,6 @@ class SyntheticConfig:
         if name == "small":
             return cls(world=replace(WorldConfig(), duration_s=8.0),
                        lidar=replace(LidarConfig(), beams=16, columns=500),
-                       window=WindowConfig(history=3, interval_s=0.3, horizon_s=1.0), logs=2)
+                       window=WindowConfig(history=3, interval_s=0.3, horizon_s=1.0), logs=2,
+                       cache_sweeps=True)
         raise ValueError(f"SyntheticConfig.preset: unknown preset {name!r} (paper, small)")

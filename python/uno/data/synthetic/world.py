@@ -45,6 +45,7 @@ class SyntheticWorld:
             [np.zeros((n, 2)), self.agent_size[:, 2] / 2]), np.zeros(n), self.agent_size / 2)
         self.rig = LidarRig(self.config.lidar)
         self.n_sweeps = int(np.floor(wcfg.duration_s / self.rig.period + 1e-9))
+        self._sweeps = {}  # k -> (Sweep, labels) when config.cache_sweeps
 
     # --- time --------------------------------------------------------------------------------
     def sweep_timestamp_ns(self, k: int) -> int:
@@ -55,7 +56,12 @@ class SyntheticWorld:
         """(Sweep, hit label [N]) of sweep k: label = agent index, -1 scenery, -2 ground."""
         if not 0 <= k < self.n_sweeps:
             raise IndexError(f"synthetic world {self.seed}: sweep {k} outside [0, {self.n_sweeps})")
-        return render_sweep(self, k, np.random.default_rng([self.seed, 1, k]))
+        if k in self._sweeps:
+            return self._sweeps[k]
+        rendered = render_sweep(self, k, np.random.default_rng([self.seed, 1, k]))
+        if self.config.cache_sweeps:
+            self._sweeps[k] = rendered
+        return rendered
 
     # --- oracle ---------------------------------------------------------------------------------
     def _pairs(self, prims: Primitives, traj: Trajectories, x, y, t):
