@@ -7,6 +7,7 @@
 // registers and the output row is written once. Backward: grad_value by vector atomic adds into a
 // float32 (float64) buffer, cast to the value dtype after; grad_loc and grad_weight from four dot
 // products reduced across the group with shuffles, one write per sample.
+#include "cuda_vector.cuh"
 #include "deformable_gather.h"
 
 #include <ATen/Dispatch.h>
@@ -29,17 +30,6 @@ constexpr const char* kForward = "deformable_gather";
 constexpr const char* kBackward = "deformable_gather_backward";
 constexpr int kThreads = 256;
 constexpr int64_t kMaxBlocks = int64_t(1) << 20;  // grid-stride loops cover the rest
-
-// V consecutive channels moved as one aligned vector load or store.
-template <typename T, int V>
-struct alignas(sizeof(T) * V) Pack {
-  T v[V];
-};
-
-template <typename T, int V>
-__device__ __forceinline__ Pack<T, V> load_pack(const T* p) {
-  return *reinterpret_cast<const Pack<T, V>*>(p);
-}
 
 // p[i] += a[i] for i < V; float4 atomics on sm_90 and later, where V and the row stride allow.
 template <int V>
@@ -102,7 +92,7 @@ __global__ void forward_kernel(Dims n, int lanes, const value_t* __restrict__ va
       Pack<value_t, V> o;
 #pragma unroll
       for (int i = 0; i < V; ++i) o.v[i] = static_cast<value_t>(acc[i]);
-      *reinterpret_cast<Pack<value_t, V>*>(out + bq * n.C + cv * V) = o;
+      store_pack<value_t, V>(out + bq * n.C + cv * V, o);
     }
   }
 }

@@ -9,6 +9,7 @@
 // The backward is a gather of each point's cell row of the grid gradient.
 // Work items (points or cells) get `lanes` = 2^lanes_log2 adjacent threads of a warp, each
 // handling every lanes-th group of VEC channels, so a row is read or written in coalesced vectors.
+#include "cuda_vector.cuh"
 #include "voxelize_scatter.h"
 
 #include <ATen/Dispatch.h>
@@ -28,22 +29,6 @@ namespace {
 
 constexpr int kThreads = 256;
 constexpr int kBatch = 8;  // rows in flight per thread in the per-cell sum
-
-// VEC consecutive channels, loaded and stored as one aligned vector access.
-template <typename T, int VEC>
-struct alignas(sizeof(T) * VEC) Vec {
-  T v[VEC];
-};
-
-template <typename T, int VEC>
-__device__ __forceinline__ Vec<T, VEC> load_vec(const T* p) {
-  return *reinterpret_cast<const Vec<T, VEC>*>(p);
-}
-
-template <typename T, int VEC>
-__device__ __forceinline__ void store_vec(T* p, const Vec<T, VEC>& v) {
-  *reinterpret_cast<Vec<T, VEC>*>(p) = v;
-}
 
 // float4 atomics into global memory exist from sm_90 on.
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
@@ -100,7 +85,7 @@ __global__ void scatter_atomic_kernel(const in_t* __restrict__ feats,
     const in_t* src = feats + i * channels;
     acc_t* dst = grid + m * channels;
     for (int64_t c = (t & (lanes - 1)) * VEC; c < channels; c += lanes * VEC) {
-      const Vec<in_t, VEC> f = load_vec<in_t, VEC>(src + c);
+      const Pack<in_t, VEC> f = load_pack<in_t, VEC>(src + c);
       acc_t v[VEC];
 #pragma unroll
       for (int j = 0; j < VEC; ++j) v[j] = static_cast<acc_t>(f.v[j]);
@@ -130,10 +115,10 @@ __global__ void sum_cells_kernel(const in_t* __restrict__ feats, int64_t channel
       // them (still in point order) so a long cell is not a chain of dependent memory latencies.
       int32_t p = 0;
       for (; p + kBatch <= k; p += kBatch) {
-        Vec<in_t, VEC> f[kBatch];
+        Pack<in_t, VEC> f[kBatch];
 #pragma unroll
         for (int b = 0; b < kBatch; ++b) {
-          f[b] = load_vec<in_t, VEC>(feats + order[start + p + b] * channels + c);
+          f[b] = load_pack<in_t, VEC>(feats + order[start + p + b] * channels + c);
         }
 #pragma unroll
         for (int b = 0; b < kBatch; ++b) {
@@ -142,14 +127,14 @@ __global__ void sum_cells_kernel(const in_t* __restrict__ feats, int64_t channel
         }
       }
       for (; p < k; ++p) {
-        const Vec<in_t, VEC> f = load_vec<in_t, VEC>(feats + order[start + p] * channels + c);
+        const Pack<in_t, VEC> f = load_pack<in_t, VEC>(feats + order[start + p] * channels + c);
 #pragma unroll
         for (int j = 0; j < VEC; ++j) acc[j] += static_cast<acc_t>(f.v[j]);
       }
-      Vec<out_t, VEC> o;
+      Pack<out_t, VEC> o;
 #pragma unroll
       for (int j = 0; j < VEC; ++j) o.v[j] = convert_value<out_t>(acc[j]);
-      store_vec<out_t, VEC>(row + c, o);
+      store_pack<out_t, VEC>(row + c, o);
     }
   }
 }
@@ -166,16 +151,16 @@ __global__ void gather_rows_kernel(const grad_t* __restrict__ grad_grid,
     const bool kept = m >= 0 && m < num_cells;
     feat_t* dst = grad_feats + i * channels;
     for (int64_t c = (t & (lanes - 1)) * VEC; c < channels; c += lanes * VEC) {
-      Vec<feat_t, VEC> o;
+      Pack<feat_t, VEC> o;
       if (kept) {
-        const Vec<grad_t, VEC> g = load_vec<grad_t, VEC>(grad_grid + m * channels + c);
+        const Pack<grad_t, VEC> g = load_pack<grad_t, VEC>(grad_grid + m * channels + c);
 #pragma unroll
         for (int j = 0; j < VEC; ++j) o.v[j] = convert_value<feat_t>(g.v[j]);
       } else {
 #pragma unroll
         for (int j = 0; j < VEC; ++j) o.v[j] = feat_t(0);
       }
-      store_vec<feat_t, VEC>(dst + c, o);
+      store_pack<feat_t, VEC>(dst + c, o);
     }
   }
 }
