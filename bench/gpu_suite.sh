@@ -46,15 +46,19 @@ if (has sanitizer || has racecheck) && command -v compute-sanitizer >/dev/null; 
   run_sanitizer() {
     local tool=$1; shift
     echo "-- $tool $*" | tee -a "$OUT/sanitizer.txt"
-    timeout 270 compute-sanitizer --tool "$tool" --error-exitcode 99 \
+    timeout "${SANITIZER_TIMEOUT:-270}" compute-sanitizer --tool "$tool" --error-exitcode 99 \
       python -m pytest -q -p no:cacheprovider "$@" >> "$OUT/sanitizer.txt" 2>&1
     echo "$tool exit code $?" | tee -a "$OUT/sanitizer.txt"
     grep -E "ERROR SUMMARY|RACECHECK SUMMARY|passed|failed" "$OUT/sanitizer.txt" | tail -2
   }
   has sanitizer && run_sanitizer memcheck -k "cuda and not large and not 2_31 and not 2_pow_31 and not compile" \
     "${TEST_PATHS[@]}"
-  run_sanitizer racecheck -k "cuda_matches_cpu or cuda_agrees_with_cpu" \
-    "$REPO/tests/test_voxelize.py" "$REPO/tests/test_sampler.py"
+  # racecheck instruments every shared-memory access (slow): one small case per kernel that uses it.
+  run_sanitizer racecheck \
+    "$REPO/tests/test_voxelize.py::test_cuda_matches_cpu[2000-16-grid2-3-feats_dtype3-out_dtype3]" \
+    "$REPO/tests/test_voxelize.py::test_cuda_matches_cpu[4000-128-grid4-1-feats_dtype4-out_dtype4]" \
+    "$REPO/tests/test_sampler.py::test_cuda_agrees_with_cpu[small-balanced]" \
+    "$REPO/tests/test_sampler.py::test_cuda_agrees_with_cpu[small-unbalanced]"
 fi
 
 if has bench; then

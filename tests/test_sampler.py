@@ -335,8 +335,9 @@ def test_threads_1_and_2_give_identical_output(gen):
 
 @cuda_only
 @pytest.mark.parametrize("mode", ["balanced", "unbalanced"])
-def test_cuda_agrees_with_cpu(gen, mode):
-    args = make_inputs(50000, 100000, 100000, gen=gen, mode=mode)
+@pytest.mark.parametrize("num_rays,n", [(5000, 10000), (50000, 100000)], ids=["small", "large"])
+def test_cuda_agrees_with_cpu(gen, mode, num_rays, n):
+    args = make_inputs(num_rays, n, n, gen=gen, mode=mode)
     cpu = uno_ext.sample_ray_queries(**args)
     cuda_args = {k: v.cuda() if torch.is_tensor(v) else v for k, v in args.items()}
     gpu = [t.cpu() for t in uno_ext.sample_ray_queries(**cuda_args)]
