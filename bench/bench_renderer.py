@@ -1,6 +1,6 @@
 """Rendering rate of the point cloud forecasting head: rays/s and UnO occupancy queries/s.
 
-Paper preset: UnO (17.4 M parameters, x [-100, 150) x y [-100, 100) at 0.15625 m) and the renderer head
+Paper preset: UnO (17.6 M parameters, x [-100, 150) x y [-100, 100) at 0.15625 m) and the renderer head
 (2000 queries per ray every 0.1 m). One window's Z is encoded once; then ``--rays`` (times ``--scale``)
 horizontal rays from the sensor are rendered in chunks of ``chunk_rays``. Only in-ROI samples are decoded,
 so queries/s counts the decoded ones. Before timing, two chunk sizes must agree.

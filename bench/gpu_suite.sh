@@ -42,7 +42,7 @@ fi
 if (has sanitizer || has racecheck) && command -v compute-sanitizer >/dev/null; then
   echo "== compute-sanitizer" | tee -a "$OUT/sanitizer.txt"
   # memcheck over every CUDA test; racecheck (slow) over the kernels that use shared memory (CUB
-  # block scans and sorts in the sampler and the bf16 scatter), on their CUDA-vs-CPU tests.
+  # block scans in the sampler, radix sorts in the bf16 scatter and the gather).
   run_sanitizer() {
     local tool=$1; shift
     echo "-- $tool $*" | tee -a "$OUT/sanitizer.txt"
@@ -58,7 +58,8 @@ if (has sanitizer || has racecheck) && command -v compute-sanitizer >/dev/null; 
     "$REPO/tests/test_voxelize.py::test_cuda_matches_cpu[2000-16-grid2-3-feats_dtype3-out_dtype3]" \
     "$REPO/tests/test_voxelize.py::test_cuda_matches_cpu[4000-128-grid4-1-feats_dtype4-out_dtype4]" \
     "$REPO/tests/test_sampler.py::test_cuda_agrees_with_cpu[small-balanced]" \
-    "$REPO/tests/test_sampler.py::test_cuda_agrees_with_cpu[small-unbalanced]"
+    "$REPO/tests/test_sampler.py::test_cuda_agrees_with_cpu[small-unbalanced]" \
+    "$REPO/tests/test_gather.py::test_crowded_cells_match_reference[cuda-33]"
 fi
 
 if has bench; then

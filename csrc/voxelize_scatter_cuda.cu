@@ -9,6 +9,7 @@
 // The backward is a gather of each point's cell row of the grid gradient.
 // Work items (points or cells) get `lanes` = 2^lanes_log2 adjacent threads of a warp, each
 // handling every lanes-th group of VEC channels, so a row is read or written in coalesced vectors.
+#include "cuda_sort.cuh"
 #include "cuda_vector.cuh"
 #include "voxelize_scatter.h"
 
@@ -18,7 +19,6 @@
 #include <c10/cuda/CUDAGuard.h>
 #include <torch/library.h>
 
-#include <cub/device/device_radix_sort.cuh>
 #include <cub/device/device_scan.cuh>
 #include <cuda/std/functional>
 
@@ -209,30 +209,6 @@ void exclusive_scan(const int32_t* count, int64_t* seg_start, int64_t num_cells,
                                                 num_cells, stream));
 }
 
-// Point indices in increasing cell order, stable within a cell (dropped points last).
-at::Tensor sort_by_cell(const at::Tensor& keys, const at::Tensor& values, int64_t num_cells,
-                        cudaStream_t stream) {
-  const int64_t n = keys.numel();
-  at::Tensor keys_sorted = at::empty_like(keys);
-  at::Tensor order = at::empty_like(values);
-  // Keys are at most num_cells: only their low bits need sorting passes.
-  int end_bit = 1;
-  while (end_bit < 64 && (uint64_t(1) << end_bit) <= static_cast<uint64_t>(num_cells)) ++end_bit;
-  const auto* k_in = reinterpret_cast<const uint64_t*>(keys.data_ptr<int64_t>());
-  auto* k_out = reinterpret_cast<uint64_t*>(keys_sorted.data_ptr<int64_t>());
-  size_t bytes = 0;
-  C10_CUDA_CHECK(cub::DeviceRadixSort::SortPairs(nullptr, bytes, k_in, k_out,
-                                                 values.data_ptr<int64_t>(),
-                                                 order.data_ptr<int64_t>(), n, 0, end_bit,
-                                                 stream));
-  at::Tensor temp = at::empty({static_cast<int64_t>(bytes)}, keys.options().dtype(at::kByte));
-  C10_CUDA_CHECK(cub::DeviceRadixSort::SortPairs(temp.data_ptr(), bytes, k_in, k_out,
-                                                 values.data_ptr<int64_t>(),
-                                                 order.data_ptr<int64_t>(), n, 0, end_bit,
-                                                 stream));
-  return order;
-}
-
 std::tuple<at::Tensor, at::Tensor, at::Tensor> voxelize_scatter_cuda(
     const at::Tensor& coords, const at::Tensor& feats, const at::Tensor& batch,
     c10::ArrayRef<double> lower, c10::ArrayRef<double> voxel_size, c10::ArrayRef<int64_t> shape,
@@ -293,7 +269,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> voxelize_scatter_cuda(
   exclusive_scan(count.data_ptr<int32_t>(), seg_start.data_ptr<int64_t>(), g.num_cells, opts,
                  stream);
   const at::Tensor order =
-      n > 0 ? sort_by_cell(sort_keys, sort_values, g.num_cells, stream) : cell;
+      n > 0 ? sort_pairs_by_key(sort_keys, sort_values, g.num_cells, stream).second : cell;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, feats.scalar_type(),
                                   "voxelize_scatter_feats", [&] {
     using in_t = scalar_t;

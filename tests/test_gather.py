@@ -242,6 +242,42 @@ def test_opcheck(device, gen, weighted):
                               (grad_out, *detached, mask))
 
 
+@pytest.mark.parametrize("mask", [[True, False, False], [False, True, False], [False, False, True],
+                                  [False, True, True], [True, True, False]])
+def test_backward_computes_each_wanted_gradient_alone(device, gen, mask):
+    value, loc, weight = make_inputs(2, 6, 7, 12, 40, 3, device=device, gen=gen)
+    grad_out = random_grad(value, loc, gen)
+    backward = torch.ops.uno.deformable_gather_backward
+    full = backward(grad_out, value, loc, weight, [True, True, True])
+    part = backward(grad_out, value, loc, weight, mask)
+    for wanted, one, all_three in zip(mask, part, full):
+        if wanted:
+            torch.testing.assert_close(one, all_three, rtol=1e-6, atol=1e-6)
+
+
+# Thousands of samples per cell of a tiny map, with C below, at and above one warp's vector width
+# (33: unaligned rows, 128, 256: several vectors per lane).
+@pytest.mark.parametrize("C", [33, 128, 256])
+def test_crowded_cells_match_reference(device, gen, C):
+    value, loc, weight = make_inputs(2, 2, 3, C, 3000, 2, dtype=torch.float64,
+                                     loc_dtype=torch.float64, device=device, gen=gen)
+    grad_out = random_grad(value, loc, gen)
+    ours = output_and_grads(uno_ext.deformable_gather, value, loc, weight, grad_out)
+    expected = output_and_grads(reference.deformable_gather, value, loc, weight, grad_out)
+    for a, e in zip(ours, expected, strict=True):
+        torch.testing.assert_close(a, e, atol=1e-10, rtol=1e-10)
+
+
+@cuda_only
+def test_cuda_backward_is_deterministic(gen):
+    value, loc, weight = make_inputs(1, 8, 10, 128, 20000, 2, device="cuda", gen=gen)
+    grad_out = random_grad(value, loc, gen)
+    one, two = (output_and_grads(uno_ext.deformable_gather, value, loc, weight, grad_out)
+                for _ in range(2))
+    for a, b in zip(one, two, strict=True):
+        assert torch.equal(a, b)
+
+
 def test_compiled_function_matches_eager(gen):
     value, loc, weight = make_inputs(gen=gen)
     grad_out = random_grad(value, loc, gen)
