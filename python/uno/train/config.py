@@ -55,6 +55,7 @@ class OptimSection:
     weight_decay: float = 1e-4
     betas: list = field(default_factory=lambda: [0.9, 0.999])
     grad_clip: float = 1.0  # max global gradient norm; the paper does not state one; 0 disables
+    accumulation: int = 1  # micro-batches of data.batch_size windows per process and update
 
 
 @dataclass
@@ -88,6 +89,7 @@ CHOICES = {
     ("run", "device"): ("auto", "cpu", "cuda"),
     ("data", "dataset"): ("synthetic", "av2", "kitti", "nuscenes"),
 }
+AT_LEAST_ONE = {("data", "batch_size"), ("optim", "accumulation"), ("optim", "total_steps")}
 
 
 def preset_names() -> list:
@@ -162,6 +164,8 @@ def from_dict(cls, tree: dict, where: str):
             choices = CHOICES.get(tuple(path.split(".")))
             if choices and values[name] not in choices:
                 raise ValueError(f"config key '{path}' must be one of {choices}, got {value!r}")
+            if tuple(path.split(".")) in AT_LEAST_ONE and values[name] < 1:
+                raise ValueError(f"config key '{path}' must be >= 1, got {value!r}")
     return cls(**values)
 
 

@@ -2,6 +2,7 @@
 TensorBoard scalars, tqdm progress, atomic checkpoints and exact resume.
 """
 
+import contextlib
 import time
 from pathlib import Path
 from typing import Callable, List, Optional
@@ -71,26 +72,45 @@ class Trainer:
         if resume and self.checkpoint_path.exists():
             self.load(self.checkpoint_path)
 
+    @property
+    def windows_per_step(self) -> int:
+        """Windows this process trains on per update: batch size x accumulation micro-batches."""
+        return self.cfg.data.batch_size * self.cfg.optim.accumulation
+
     # --- one step ---------------------------------------------------------------------------
 
     def train_step(self, samples: list, step: int) -> tuple:
-        """One update on this process's windows; returns (loss, class hits [2, 2]), detached."""
-        per_rank = len(samples)
+        """One update on this process's windows; returns (loss, class hits [2, 2]), detached.
+
+        The windows are processed in ``optim.accumulation`` micro-batches whose gradients add up to
+        the gradient of the mean loss over all of them (DDP synchronises only the last).
+        """
+        per_rank, parts = len(samples), self.cfg.optim.accumulation
         # Seeds by global slot: process r's j-th window has the slot a single process would give it.
         seeds = [mix_seed(self.cfg.run.seed, step, j * self.dist.world_size + self.dist.rank)
                  for j in range(per_rank)]
-        inputs, labels = self.make_batch(samples, seeds, self.device)
-        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
-            logits = self.net(inputs["points"], inputs["points_batch"], inputs["batch_size"],
-                              inputs["queries"])
-        loss = occupancy_bce(logits, labels)
+        size = -(-per_rank // parts)
         self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        loss_sum, hits = 0.0, 0
+        for start in range(0, per_rank, size):
+            stop = min(start + size, per_rank)
+            inputs, labels = self.make_batch(samples[start:stop], seeds[start:stop], self.device)
+            last = stop == per_rank
+            with contextlib.ExitStack() as stack:
+                if self.dist.enabled and not last:
+                    stack.enter_context(self.net.no_sync())
+                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+                    logits = self.net(inputs["points"], inputs["points_batch"], inputs["batch_size"],
+                                      inputs["queries"])
+                loss = occupancy_bce(logits, labels) * ((stop - start) / per_rank)
+                loss.backward()
+            loss_sum = loss_sum + loss.detach()
+            hits = hits + class_hits(logits.detach(), labels)
         if self.cfg.optim.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.optim.grad_clip)
         self.optimizer.step()
         self.scheduler.step()
-        return loss.detach(), class_hits(logits.detach(), labels)
+        return loss_sum, hits
 
     # --- the loop ---------------------------------------------------------------------------
 
@@ -100,7 +120,7 @@ class Trainer:
         Returns this process's loss at each step it ran.
         """
         run, end = self.cfg.run, min(until_step or self.cfg.optim.total_steps, self.cfg.optim.total_steps)
-        sampler = StepBatchSampler(len(self.dataset), self.cfg.data.batch_size, self.dist.rank,
+        sampler = StepBatchSampler(len(self.dataset), self.windows_per_step, self.dist.rank,
                                    self.dist.world_size, run.seed, start_step=self.step)
         # A private generator: creating the loader must not draw from the global RNG being resumed.
         loader = DataLoader(self.dataset, batch_sampler=sampler, collate_fn=list,
@@ -152,7 +172,7 @@ class Trainer:
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "step": self.step,
-            "sampler": {"world_size": self.dist.world_size, "batch_size": self.cfg.data.batch_size,
+            "sampler": {"world_size": self.dist.world_size, "batch_size": self.windows_per_step,
                         "seed": self.cfg.run.seed, "next_step": self.step},
             "rng": rngs,
             "config": self.cfg.to_dict(),
@@ -161,7 +181,7 @@ class Trainer:
     def load(self, path: Path) -> None:
         """Restores a checkpoint written by :meth:`save` with the same processes and batch."""
         state = load_checkpoint(path)
-        expected = {"world_size": self.dist.world_size, "batch_size": self.cfg.data.batch_size,
+        expected = {"world_size": self.dist.world_size, "batch_size": self.windows_per_step,
                     "seed": self.cfg.run.seed}
         found = {k: state["sampler"].get(k) for k in expected}
         if found != expected:
