@@ -56,7 +56,8 @@ def test_train_writes_checkpoint_and_logs_then_resumes(tmp_path, capsys):
     acc = EventAccumulator(str(tmp_path / "tb"))
     acc.Reload()
     assert [e.step for e in acc.Scalars("train/loss")] == [0, 1, 2]
-    for tag in ("train/accuracy_positive", "train/accuracy_negative", "train/lr", "train/samples_per_s"):
+    for tag in ("train/accuracy_positive", "train/accuracy_negative", "train/lr", "train/samples_per_s",
+                "train/step_time_s"):
         assert len(acc.Scalars(tag)) == 3, tag
 
 

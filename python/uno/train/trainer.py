@@ -216,7 +216,10 @@ class _Window:
             "accuracy_positive": pos_right / max(pos_total, 1.0),
             "accuracy_negative": neg_right / max(neg_total, 1.0),
             "samples_per_s": self.samples * info.world_size / elapsed,
+            "step_time_s": elapsed / max(steps / info.world_size, 1.0),
         }
+        if info.device.type == "cuda":  # this process's peak, GiB
+            scalars["peak_memory_gib"] = torch.cuda.max_memory_allocated(info.device) / 2**30
         self.sums.zero_()
         self.samples, self.start = 0, time.perf_counter()
         return scalars
