@@ -113,20 +113,26 @@ __global__ void forward_kernel(Dims n, int lanes, const value_t* __restrict__ va
   }
 }
 
-// Sum of v over the group of `lanes` lanes holding this lane; every lane of the group calls it.
+// The lanes of this lane's group of `lanes` (aligned within the warp).
+__device__ __forceinline__ unsigned group_mask(int lanes) {
+  const int lane = threadIdx.x & 31;
+  return lanes == 32 ? 0xffffffffu : ((1u << lanes) - 1u) << (lane & ~(lanes - 1));
+}
+
+// Sum of v over the group; every lane of the group calls it.
 template <typename acc_t>
 __device__ __forceinline__ acc_t group_sum(acc_t v, int lanes) {
-  const int lane = threadIdx.x & 31;
-  const unsigned mask =
-      lanes == 32 ? 0xffffffffu : ((1u << lanes) - 1u) << (lane & ~(lanes - 1));
+  const unsigned mask = group_mask(lanes);
   for (int offset = lanes / 2; offset > 0; offset /= 2) v += __shfl_xor_sync(mask, v, offset);
   return v;
 }
 
 // One group per map cell (b, y, x). grad_value (null: not wanted) gets the cell's row; dots (null:
 // not wanted) gets dots[4 s + j] = <grad_out row of s, value row of this cell> for each sample s
-// whose corner j is this cell. Loop bounds are uniform within a group, so its lanes reach the
-// shuffles together.
+// whose corner j is this cell. The group's lanes first prepare one sample each (index, corner,
+// bilinear weight times sample weight), then all of them use each sample in turn, so the grad_out
+// row loads do not wait on one another's index loads. Loop bounds are uniform within a group, so
+// its lanes reach the shuffles together.
 template <typename value_t, typename loc_t, int V>
 __global__ void cell_backward_kernel(Dims n, int lanes, const value_t* __restrict__ grad_out,
                                      const value_t* __restrict__ value,
@@ -142,6 +148,7 @@ __global__ void cell_backward_kernel(Dims n, int lanes, const value_t* __restric
   const int64_t thread = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
   const int64_t stride = int64_t(gridDim.x) * blockDim.x / lanes;
   const int sub = threadIdx.x % lanes;
+  const unsigned mask = group_mask(lanes);
   for (int64_t cell = thread / lanes; cell < cells; cell += stride) {
     const int64_t x = cell % n.W, y = (cell / n.W) % n.H, b = cell / (n.W * n.H);
     for (int64_t cv0 = 0; cv0 < vectors; cv0 += lanes) {
@@ -159,25 +166,37 @@ __global__ void cell_backward_kernel(Dims n, int lanes, const value_t* __restric
         // Keys (y - dy, x - 1) and (y - dy, x) are adjacent: one contiguous run of samples.
         const int64_t k = n.key(b, y - dy, x - 1);
         const int64_t end = starts[k + 2];
-        for (int64_t i = starts[k]; i < end; ++i) {
-          const int64_t s = samples[i];
-          const int j = 2 * dy + (keys[i] == k ? 1 : 0);
-          const Bilinear<acc_t> bl = bilinear_at<acc_t>(loc[2 * s], loc[2 * s + 1], n.H, n.W);
-          Pack<value_t, V> g;
-          if (active) g = load_pack<value_t, V>(grad_out + (s / n.K) * n.C + cv * V);
-          if (grad_value && active) {
-            const acc_t a = (weight ? static_cast<acc_t>(weight[s]) : acc_t(1)) * bl.w[j];
-#pragma unroll
-            for (int e = 0; e < V; ++e) acc[e] += a * static_cast<acc_t>(g.v[e]);
+        for (int64_t i0 = starts[k]; i0 < end; i0 += lanes) {
+          int64_t my_s = 0;
+          int my_j = 0;
+          acc_t my_a = 0;
+          if (i0 + sub < end) {
+            my_s = samples[i0 + sub];
+            my_j = 2 * dy + (keys[i0 + sub] == k ? 1 : 0);
+            const Bilinear<acc_t> bl =
+                bilinear_at<acc_t>(loc[2 * my_s], loc[2 * my_s + 1], n.H, n.W);
+            my_a = (weight ? static_cast<acc_t>(weight[my_s]) : acc_t(1)) * bl.w[my_j];
           }
-          if (dots) {
-            acc_t d = 0;
-            if (active) {
+          const int count = static_cast<int>(min(int64_t(lanes), end - i0));
+          for (int t = 0; t < count; ++t) {
+            const int64_t s = __shfl_sync(mask, my_s, t, lanes);
+            const acc_t a = __shfl_sync(mask, my_a, t, lanes);
+            Pack<value_t, V> g;
+            if (active) g = load_pack<value_t, V>(grad_out + (s / n.K) * n.C + cv * V);
+            if (grad_value && active) {
 #pragma unroll
-              for (int e = 0; e < V; ++e) d += static_cast<acc_t>(g.v[e]) * here[e];
+              for (int e = 0; e < V; ++e) acc[e] += a * static_cast<acc_t>(g.v[e]);
             }
-            d = group_sum(d, lanes);
-            if (sub == 0) dots[4 * s + j] += d;
+            if (dots) {
+              const int j = __shfl_sync(mask, my_j, t, lanes);
+              acc_t d = 0;
+              if (active) {
+#pragma unroll
+                for (int e = 0; e < V; ++e) d += static_cast<acc_t>(g.v[e]) * here[e];
+              }
+              d = group_sum(d, lanes);
+              if (sub == 0) dots[4 * s + j] += d;
+            }
           }
         }
       }

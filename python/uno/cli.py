@@ -1,4 +1,4 @@
-"""The ``uno`` command: ``uno train``, ``uno demo`` and ``uno info``.
+"""The ``uno`` command: ``uno train``, ``uno demo``, ``uno eval`` and ``uno info``.
 
     uno train --config small --out runs/mine optim.total_steps=2000 loss.n_pos=8192
     torchrun --nproc_per_node 8 -m uno.cli train --config paper --resume
@@ -38,13 +38,14 @@ def demo(args: argparse.Namespace) -> None:
 def evaluate(args: argparse.Namespace) -> None:
     """Point cloud forecasting benchmark: renderer, baselines, paper-shaped tables (uno.eval.benchmark)."""
     from uno.eval.benchmark import run_benchmark
+    from uno.eval.pointcloud_metrics import MODES
 
     given = {"Unbalanced UnO": args.unbalanced, "Free-Space-Rendering": args.free_space,
              "Depth-Rendering": args.depth_rendering}
     run_benchmark(args.checkpoint, args.out, args.overrides, renderer=args.renderer,
                   renderer_steps=args.renderer_steps, windows=args.windows, ray_stride=args.ray_stride,
-                  mode=args.mode, baseline_checkpoints=given, train_baselines=args.train_baselines,
-                  eval_root=args.eval_root)
+                  modes=MODES if args.mode == "both" else (args.mode,), baseline_checkpoints=given,
+                  train_baselines=args.train_baselines, eval_root=args.eval_root)
 
 
 def info(args: argparse.Namespace) -> None:
@@ -90,7 +91,8 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--renderer-steps", type=int, default=500, help="renderer training steps")
     e.add_argument("--windows", type=int, default=8, help="held-out windows evaluated (spread evenly)")
     e.add_argument("--ray-stride", type=int, default=5, help="score every n-th future ray")
-    e.add_argument("--mode", default="evalkit", choices=("evalkit", "4d-occ"), help="scoring protocol")
+    e.add_argument("--mode", default="both", choices=("both", "4d-occ", "evalkit"),
+                   help="scoring protocol: 4d-occ (Table 1 shape), evalkit (Table 3 shape) or both")
     e.add_argument("--eval-root", help="AV2/KITTI/nuScenes split folder to evaluate (real data)")
     e.add_argument("--unbalanced", help="checkpoint of an Unbalanced UnO (loss.mode=unbalanced)")
     e.add_argument("--free-space", help="checkpoint of a Free-Space-Rendering world model")

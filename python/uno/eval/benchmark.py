@@ -2,10 +2,11 @@
 
 From a training checkpoint: trains the learned renderer on the training windows (UnO frozen), obtains the
 baseline world models (given checkpoints, or trained here on the same data and schedule with
-``train_baselines``), scores every method on the held-out windows and writes ``results.md`` /
-``results.json``. The synthetic world's held-out windows come from log seeds no training log uses; for AV2,
-KITTI or nuScenes, ``eval_root`` names the split folder evaluated (the checkpoint's ``data.root`` stays the
-training windows the renderer learns from).
+``train_baselines``), predicts every held-out window once per method, scores those depths in each protocol
+(by default both: ``4d-occ`` for the Table 1 shape, ``evalkit`` for the Table 3 shape) and writes
+``results.md`` / ``results.json``. The synthetic world's held-out windows come from log seeds no training log
+uses; for AV2, KITTI or nuScenes, ``eval_root`` names the split folder evaluated (the checkpoint's
+``data.root`` stays the training windows the renderer learns from).
 """
 
 import dataclasses
@@ -22,6 +23,7 @@ from uno.train.distributed import pick_device
 
 from . import baselines
 from .forecast import evaluate_forecasts, write_results
+from .pointcloud_metrics import MODES
 from .ray_training import fit_ray_objective, fit_renderer
 
 HELD_OUT_SEED_OFFSET = 10_000  # as ``uno demo``: held-out synthetic logs use seeds no training log uses
@@ -61,10 +63,10 @@ def _world_model(name: str, cfg: TrainConfig, given: Optional[str], train: bool,
 
 
 def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: Optional[str] = None,
-                  renderer_steps: int = 500, windows: int = 8, ray_stride: int = 5, mode: str = "evalkit",
-                  baseline_checkpoints: Optional[Dict[str, str]] = None, train_baselines: bool = False,
-                  eval_root: Optional[str] = None, progress: bool = True) -> Dict:
-    """Runs the benchmark; returns {method: summary} (see ``forecast.evaluate_forecasts``).
+                  renderer_steps: int = 500, windows: int = 8, ray_stride: int = 5,
+                  modes: Sequence[str] = MODES, baseline_checkpoints: Optional[Dict[str, str]] = None,
+                  train_baselines: bool = False, eval_root: Optional[str] = None, progress: bool = True) -> Dict:
+    """Runs the benchmark; returns {mode: {method: summary}} (see ``forecast.evaluate_forecasts``).
 
     ``renderer`` is a ``RendererConfig`` preset name, by default the checkpoint's model preset.
     """
@@ -85,7 +87,7 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
     count = min(windows, len(held_out))
     indices = sorted({round(i * (len(held_out) - 1) / max(1, count - 1)) for i in range(count)})
     split += f", {len(indices)} of {len(held_out)} windows, every {ray_stride}th future ray"
-    print(f"evaluating on {split} with the {mode} protocol", flush=True)
+    print(f"evaluating on {split}; protocols: {', '.join(modes)}", flush=True)
 
     uno = load_model(checkpoint, device)
     world_models = {"UnO": uno}
@@ -112,13 +114,13 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
     for tau in THRESHOLDS:
         methods[f"UnO, threshold {tau}"] = baselines.ThresholdRendering(uno, rcfg, tau)
 
-    summaries = evaluate_forecasts(methods, held_out, indices, device, mode=mode, ray_stride=ray_stride,
-                                   progress=progress)
+    results = evaluate_forecasts(methods, held_out, indices, device, modes=modes, ray_stride=ray_stride,
+                                 progress=progress)
     missing = [n for n in ("Unbalanced UnO", "Free-Space-Rendering", "Depth-Rendering") if n not in world_models]
-    md = write_results(out, summaries, split, mode, extra={
+    md = write_results(out, results, split, extra={
         "checkpoint": str(checkpoint), "renderer": dataclasses.asdict(rcfg), "renderer_steps": renderer_steps,
         "renderer_loss": renderer_losses, "missing_baselines": missing, "windows": indices})
     print(md)
     if missing:
         print(f"not evaluated (give --baseline checkpoints or --train-baselines): {', '.join(missing)}")
-    return summaries
+    return results
