@@ -25,8 +25,9 @@
 //               (positive-eligible rays), labelled by the segment they fall in.
 // An empty set with a count > 0 to draw from it is an error naming the mask.
 //
-// Algorithm (same on CPU and CUDA): rays are split into chunks of kChunk; pass 1 sums each
-// chunk's weights in float64 and counts its weighted rays, pass 2 scans the chunk sums, pass 3
+// Algorithm (same on CPU and CUDA): rays are split into chunks (kChunk rays on the CPU, fewer on
+// CUDA, so that more blocks run at once); pass 1 sums each chunk's weights in float64 and counts
+// its weighted rays, pass 2 scans the chunk sums, pass 3
 // writes a compacted table per weight set: the rays of positive weight and the inclusive prefix
 // sums of their weights (a table of unit weights, the balanced positives, needs no sums). The
 // table sizes go to the host between passes 2 and 3 (on CUDA a synchronization). Row j of stream
@@ -54,7 +55,7 @@ namespace sampler {
 // Rays per chunk of the deterministic prefix sum.
 constexpr int64_t kChunk = 2048;
 
-UNO_HD int64_t chunks(int64_t num_rays) { return (num_rays + kChunk - 1) / kChunk; }
+UNO_HD int64_t chunks(int64_t num_rays, int64_t chunk = kChunk) { return (num_rays + chunk - 1) / chunk; }
 
 // Philox sub-streams: each kind of row draws from its own stream, indexed by its row within it.
 constexpr uint32_t kStreamPositive = 0;

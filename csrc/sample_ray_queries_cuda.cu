@@ -14,10 +14,11 @@ namespace uno {
 namespace sampler {
 namespace {
 
-constexpr int kScanThreads = 256;     // a block walks its chunk of kChunk rays 256 at a time
+constexpr int kScanThreads = 256;     // a block walks its chunk of kCudaChunk rays 256 at a time
 constexpr int kOffsetThreads = 512;  // the one block that scans the chunk totals
 constexpr int kSampleThreads = 256;
-static_assert(kChunk % kScanThreads == 0, "a chunk is a whole number of block steps");
+constexpr int64_t kCudaChunk = 2 * kScanThreads;  // 977 blocks for 500k rays (2048: 245)
+static_assert(kCudaChunk % kScanThreads == 0, "a chunk is a whole number of block steps");
 
 // Pass 1 (kWrite = false) stores each chunk's weighted-ray count and weight sum per table in
 // count / weight [tables, num_chunks + 1]. Pass 3 (kWrite = true) reads the chunk offsets pass 2
@@ -36,10 +37,10 @@ __global__ void __launch_bounds__(kScanThreads)
   __shared__ double step_total;
   const int64_t b = blockIdx.x;
   const int tables = num_tables(balanced);
-  const int64_t end = (b + 1) * kChunk < in.num_rays ? (b + 1) * kChunk : in.num_rays;
+  const int64_t end = (b + 1) * kCudaChunk < in.num_rays ? (b + 1) * kCudaChunk : in.num_rays;
   int64_t run_count[2] = {0, 0};
   double run_weight[2] = {0.0, 0.0};
-  for (int64_t first = b * kChunk; first < end; first += kScanThreads) {
+  for (int64_t first = b * kCudaChunk; first < end; first += kScanThreads) {
     const int64_t r = first + threadIdx.x;
     const Segments seg = r < end ? ray_segments(in, r, delta) : Segments{0.0, 0.0, 0.0};
 #pragma unroll  // keeps the per-table running sums in registers
@@ -142,7 +143,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> sample_cuda(
     double delta, int64_t seed, bool balanced) {
   const auto in = ray_inputs<scalar_t>(origins, points, times, pos_mask, neg_mask);
   const int tables = num_tables(balanced);
-  const int64_t num_chunks = chunks(in.num_rays);
+  const int64_t num_chunks = chunks(in.num_rays, kCudaChunk);
   const cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   const auto long_opts = origins.options().dtype(at::kLong);
   const auto double_opts = origins.options().dtype(at::kDouble);
