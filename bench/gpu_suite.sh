@@ -3,7 +3,8 @@
 # compute-sanitizer (memcheck, racecheck) over the CUDA tests, every benchmark, and the
 # paper-preset training step. Results go to $OUT (default bench/out): results.md (tables),
 # tests.txt, sanitizer.txt, build.txt.
-#   usage: bash bench/gpu_suite.sh [STAGE ...]   stages: build tests sanitizer bench train (default: all)
+#   usage: bash bench/gpu_suite.sh [STAGE ...]   stages: build tests sanitizer bench train (default: all),
+#   and scaling (multi-GPU torchrun runs, SCALING_ARGS="--gpus 1 2 --curves 300")
 #   (sanitizer = memcheck + racecheck; racecheck alone is a stage too)
 #   TESTS="tests/test_gather.py ..." narrows the test stage; BENCHES="gather render" the bench stage.
 set -uo pipefail
@@ -69,6 +70,12 @@ if has bench; then
     echo "" >> "$RES"; echo "## $(basename "$b")" >> "$RES"
     timeout 300 python "$b" --device cuda --markdown 2>&1 | tee -a "$RES"
   done
+fi
+
+if has scaling; then  # torchrun over the GPUs present (bench/scaling.py); not in the default stages
+  echo "" >> "$RES"; echo "## scaling.py" >> "$RES"
+  timeout 540 python "$REPO/bench/scaling.py" --out "$OUT/scaling" ${SCALING_ARGS:-} 2>&1 \
+    | tee "$OUT/scaling.txt" | tail -20 >> "$RES"
 fi
 
 if has train; then
