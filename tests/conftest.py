@@ -1,6 +1,9 @@
-"""Shared fixtures: the devices every op test runs on, and fresh random generators."""
+"""Shared fixtures: the devices every op test runs on, fresh random generators, and the real
+Argoverse 2 sample files."""
 
+import os
 import zlib
+from pathlib import Path
 
 import pytest
 import torch
@@ -24,3 +27,9 @@ def gen(request):
 
 
 cuda_only = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+
+# The real Argoverse 2 sample, in ../shared/data next to the repository (UNO_AV2_SAMPLE overrides).
+AV2_SAMPLE = Path(os.environ.get(
+    "UNO_AV2_SAMPLE", Path(__file__).resolve().parents[2] / "shared" / "data" / "av2_sensor_sample"))
+needs_av2_sample = pytest.mark.skipif(not AV2_SAMPLE.is_dir(),
+                                      reason=f"the Argoverse 2 sample is not at {AV2_SAMPLE}")

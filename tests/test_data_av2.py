@@ -12,9 +12,9 @@ import pytest
 from uno.data.av2 import AV2_CATEGORIES, Av2Dataset, load_av2_log
 from uno.data.windows import WindowConfig
 
-ROOT = Path(__file__).resolve().parents[1] / ".." / ".." / "shared" / "data" / "av2_sensor_sample"
-if not ROOT.exists():
-    ROOT = Path("/work/shared/data/av2_sensor_sample")
+from conftest import AV2_SAMPLE as ROOT, needs_av2_sample
+
+pytestmark = needs_av2_sample
 LOG = ROOT / "val" / "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
 SHORT = WindowConfig(history=1, interval_s=0.1, horizon_s=0.1)
 

@@ -6,7 +6,9 @@ from uno.data import stats
 from uno.data.pseudo_labels import main as pseudo_labels_main
 from uno.viz import bev
 
-AV2 = "/work/shared/data/av2_sensor_sample"
+from conftest import AV2_SAMPLE, needs_av2_sample
+
+AV2 = str(AV2_SAMPLE)
 
 
 def _png(path):
@@ -21,12 +23,14 @@ def test_bev_of_a_synthetic_sweep(tmp_path, capsys):
     assert "boxes" in capsys.readouterr().out
 
 
+@needs_av2_sample
 def test_bev_of_an_av2_sweep(tmp_path, capsys):
     bev.main(["--out", str(tmp_path / "a.png"), "--dataset", "av2", "--root", AV2, "--sweep", "0"])
     _png(tmp_path / "a.png")
     assert "99229 points" in capsys.readouterr().out
 
 
+@needs_av2_sample
 def test_pseudo_label_picture_on_av2(tmp_path, capsys):
     pseudo_labels_main(["--root", AV2, "--out", str(tmp_path / "y.png"), "--n", "3000"])
     _png(tmp_path / "y.png")

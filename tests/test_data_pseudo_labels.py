@@ -1,7 +1,6 @@
 """UnO pseudo-labels on the real AV2 sample: positives within delta behind future returns,
 negatives between origin and return, per-sample seeds in a batch, balanced and unbalanced."""
 
-from pathlib import Path
 
 import pytest
 import torch
@@ -9,7 +8,9 @@ import torch
 import uno_ext
 from uno.data import Av2Dataset, WindowConfig, collate_windows, pseudo_labels
 
-ROOT = Path("/work/shared/data/av2_sensor_sample")
+from conftest import AV2_SAMPLE as ROOT, needs_av2_sample
+
+pytestmark = needs_av2_sample
 DELTA = 0.1
 
 
