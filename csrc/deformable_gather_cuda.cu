@@ -178,6 +178,7 @@ __global__ void cell_backward_kernel(Dims n, int lanes, const value_t* __restric
             my_a = (weight ? static_cast<acc_t>(weight[my_s]) : acc_t(1)) * bl.w[my_j];
           }
           const int count = static_cast<int>(min(int64_t(lanes), end - i0));
+          acc_t my_dot = 0;  // <grad_out row, this cell's row> of this lane's sample
           for (int t = 0; t < count; ++t) {
             const int64_t s = __shfl_sync(mask, my_s, t, lanes);
             const acc_t a = __shfl_sync(mask, my_a, t, lanes);
@@ -188,15 +189,19 @@ __global__ void cell_backward_kernel(Dims n, int lanes, const value_t* __restric
               for (int e = 0; e < V; ++e) acc[e] += a * static_cast<acc_t>(g.v[e]);
             }
             if (dots) {
-              const int j = __shfl_sync(mask, my_j, t, lanes);
               acc_t d = 0;
               if (active) {
 #pragma unroll
                 for (int e = 0; e < V; ++e) d += static_cast<acc_t>(g.v[e]) * here[e];
               }
               d = group_sum(d, lanes);
-              if (sub == 0) dots[4 * s + j] += d;
+              if (sub == t) my_dot = d;
             }
+          }
+          // One write per (sample, corner); later channel blocks add to the first's.
+          if (dots && sub < count) {
+            acc_t* slot = dots + 4 * my_s + my_j;
+            *slot = cv0 == 0 ? my_dot : *slot + my_dot;
           }
         }
       }

@@ -39,7 +39,7 @@ def test_uno_eval_writes_paper_shaped_tables(checkpoint, tmp_path, capsys):
             assert all(summary["average"][k] >= 0 for k in ("NFCD", "CD", "AbsRel", "L1"))
     md = (tmp_path / "results.md").read_text()
     assert md.startswith("Split evaluated: synthetic held-out logs")
-    assert f"### {forecast.TABLES['4d-occ']}" in md and f"### {forecast.TABLES['evalkit']}" in md
+    assert 0 < md.index(f"### {forecast.TABLES['4d-occ']}") < md.index(f"### {forecast.TABLES['evalkit']}")
     assert md.count("| method | NFCD (m^2) | CD (m^2) | AbsRel (%) | L1 (m) | frames |") == 2
     assert "Split evaluated" in capsys.readouterr().out
     for name in ("unbalanced_uno/checkpoint.pt", "free_space_rendering.pt", "depth_rendering.pt",

@@ -87,7 +87,8 @@ def markdown_tables(results: Dict[str, Dict[str, Dict]], split: str) -> str:
     """Markdown: per protocol, the paper-shaped table (a row per method, columns NFCD, CD, AbsRel, L1 averaged
     over all frames, the lowest of each column in bold), then each metric per horizon."""
     lines = [f"Split evaluated: {split}.", ""]
-    for mode, summaries in results.items():
+    for mode in [m for m in TABLES if m in results]:  # Table 1 first
+        summaries = results[mode]
         rows = _rows(summaries)
         best = {k: min(summaries[r]["average"][k] for r in rows) for k, _, _ in COLUMNS}
         cells = [[LABELS.get(r, r)]
