@@ -1,18 +1,23 @@
 // CUDA kernels of deformable_gather (contract in deformable_gather.h).
 //
-// Work is reordered by map cell so that neighbouring warps touch neighbouring map rows (L2 hits
-// instead of random DRAM reads): each sample's key is the cell of its top-left corner, and a CUB
-// radix sort gives the samples (backward) or queries (forward, by their first sample) in key order.
 // A group of L lanes (L a power of two <= 32, enough for one 16-byte vector of channels per lane
-// when C allows) owns one query (forward) or one map cell (backward), so a C = 128 float32 row is
-// one coalesced 512-byte access per warp and small C (multi-scale attention heads of 16 channels)
-// packs several groups into a warp.
-// Forward: the K samples of a query accumulate in float32 registers; the output row is written once.
-// Backward, a segmented reduction with no atomics: each cell's group visits the samples of the four
-// keys whose corners include it (a key's samples are contiguous after the sort), sums their
-// weighted grad_out rows in registers and writes its grad_value row once, in the value dtype; the
-// same pass forms <grad_out row, value row> for that (sample, corner), which a last per-sample
-// kernel turns into grad_loc and grad_weight. Sums run in sorted order: results are deterministic.
+// when C allows) owns one query, sample or map cell, so a C = 128 float32 row is one coalesced
+// 512-byte access per warp and small C (multi-scale attention heads of 16 channels) packs several
+// groups into a warp. The forward sums a query's K samples in float32 registers and writes its
+// output row once. Two orders of work:
+//  - cell order, for wide rows (>= kCellOrderBytes: the decoder's 128 channels), whose queries
+//    come in random order: each sample's key is the cell of its top-left corner and a CUB radix
+//    sort orders the queries (forward, by their first sample) and the samples (backward), so
+//    neighbouring warps reuse map rows from L2. The backward is then a segmented reduction with
+//    no atomics: each cell's group visits the samples of the four keys whose corners include it
+//    (contiguous after the sort), sums their weighted grad_out rows in registers and writes its
+//    grad_value row once, in the value dtype (deterministic); the same pass stores each (sample,
+//    corner) dot product <grad_out row, value row>, which a per-sample kernel turns into grad_loc
+//    and grad_weight.
+//  - input order, for narrow rows (attention heads, whose queries come in raster order already,
+//    so sorting costs more than it saves): one group per sample, grad_value by vector atomics into
+//    a float32 (float64) buffer, grad_loc and grad_weight from four dot products reduced across
+//    the group with shuffles.
 #include "cuda_sort.cuh"
 #include "cuda_vector.cuh"
 #include "deformable_gather.h"
@@ -37,6 +42,31 @@ constexpr const char* kForward = "deformable_gather";
 constexpr const char* kBackward = "deformable_gather_backward";
 constexpr int kThreads = 256;
 constexpr int64_t kMaxBlocks = int64_t(1) << 20;  // grid-stride loops cover the rest
+constexpr int64_t kCellOrderBytes = 256;          // rows at least this wide take the cell order
+
+// p[i] += a[i] for i < V; float4 atomics on sm_90 and later, where V and the row stride allow.
+template <int V>
+__device__ __forceinline__ void atomic_add_pack(float* p, const float (&a)[V]) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+  constexpr bool kFloat4 = V % 4 == 0;
+#else
+  constexpr bool kFloat4 = false;
+#endif
+  if constexpr (kFloat4) {
+#pragma unroll
+    for (int i = 0; i < V; i += 4)
+      atomicAdd(reinterpret_cast<float4*>(p + i), make_float4(a[i], a[i + 1], a[i + 2], a[i + 3]));
+  } else {
+#pragma unroll
+    for (int i = 0; i < V; ++i) atomicAdd(p + i, a[i]);
+  }
+}
+
+template <int V>
+__device__ __forceinline__ void atomic_add_pack(double* p, const double (&a)[V]) {
+#pragma unroll
+  for (int i = 0; i < V; ++i) atomicAdd(p + i, a[i]);
+}
 
 struct Dims {
   int64_t B, H, W, C, Q, K;
@@ -85,7 +115,7 @@ __global__ void forward_kernel(Dims n, int lanes, const value_t* __restrict__ va
   const int64_t stride = int64_t(gridDim.x) * blockDim.x / lanes;
   const int sub = threadIdx.x % lanes;
   for (int64_t i = thread / lanes; i < queries; i += stride) {
-    const int64_t bq = order[i], b = bq / n.Q;
+    const int64_t bq = order ? order[i] : i, b = bq / n.Q;
     for (int64_t cv = sub; cv < vectors; cv += lanes) {
       acc_t acc[V];
 #pragma unroll
@@ -215,6 +245,73 @@ __global__ void cell_backward_kernel(Dims n, int lanes, const value_t* __restric
   }
 }
 
+// Input order: one group per sample (b, q, k). grad_value is the accumulator (null: not wanted);
+// grad_loc and grad_weight may be null too. The loop bound is uniform per warp so every lane
+// reaches the shuffles.
+template <typename value_t, typename loc_t, int V>
+__global__ void sample_backward_kernel(Dims n, int lanes, const value_t* __restrict__ grad_out,
+                                       const value_t* __restrict__ value,
+                                       const loc_t* __restrict__ loc,
+                                       const loc_t* __restrict__ weight,
+                                       at::opmath_type<value_t>* __restrict__ grad_value,
+                                       loc_t* __restrict__ grad_loc,
+                                       loc_t* __restrict__ grad_weight) {
+  using acc_t = at::opmath_type<value_t>;
+  const int64_t samples = n.B * n.Q * n.K, vectors = n.C / V;
+  const int groups_per_warp = 32 / lanes;
+  const int lane = threadIdx.x & 31, sub = lane % lanes;
+  const int64_t warp = (int64_t(blockIdx.x) * blockDim.x + threadIdx.x) / 32;
+  const int64_t warps = int64_t(gridDim.x) * blockDim.x / 32;
+  const bool dots = grad_loc || grad_weight;
+  for (int64_t s0 = warp * groups_per_warp; s0 < samples; s0 += warps * groups_per_warp) {
+    const int64_t s = s0 + lane / lanes;
+    acc_t d[4] = {0, 0, 0, 0};
+    Bilinear<acc_t> bl;
+    acc_t ws = 0;
+    if (s < samples) {
+      bl = bilinear_at<acc_t>(loc[2 * s], loc[2 * s + 1], n.H, n.W);
+      ws = weight ? static_cast<acc_t>(weight[s]) : acc_t(1);
+    }
+    if (bl.any) {
+      const int64_t bq = s / n.K, b = bq / n.Q;
+      for (int64_t cv = sub; cv < vectors; cv += lanes) {
+        const Pack<value_t, V> g = load_pack<value_t, V>(grad_out + bq * n.C + cv * V);
+#pragma unroll
+        for (int j = 0; j < 4; ++j) {
+          if (!bl.in[j]) continue;
+          const int64_t row = corner_offset(bl, j, b, n.H, n.W, n.C) + cv * V;
+          if (dots) {
+            const Pack<value_t, V> v = load_pack<value_t, V>(value + row);
+#pragma unroll
+            for (int e = 0; e < V; ++e) d[j] += static_cast<acc_t>(g.v[e]) * static_cast<acc_t>(v.v[e]);
+          }
+          if (grad_value) {
+            const acc_t a = ws * bl.w[j];
+            acc_t add[V];
+#pragma unroll
+            for (int e = 0; e < V; ++e) add[e] = a * static_cast<acc_t>(g.v[e]);
+            atomic_add_pack<V>(grad_value + row, add);
+          }
+        }
+      }
+    }
+    if (!dots) continue;
+#pragma unroll
+    for (int j = 0; j < 4; ++j)
+      for (int offset = lanes / 2; offset > 0; offset /= 2)
+        d[j] += __shfl_xor_sync(0xffffffffu, d[j], offset);
+    if (s < samples && sub == 0) {
+      gather::SampleGrad<acc_t> sg{0, 0, 0};
+      if (bl.any) sg = gather::sample_grad(bl, d, ws);
+      if (grad_loc) {
+        grad_loc[2 * s] = static_cast<loc_t>(sg.x);
+        grad_loc[2 * s + 1] = static_cast<loc_t>(sg.y);
+      }
+      if (grad_weight) grad_weight[s] = static_cast<loc_t>(sg.weight);
+    }
+  }
+}
+
 // grad_loc and grad_weight (either may be null) of each sample from its four corner dot products.
 template <typename loc_t, typename acc_t>
 __global__ void sample_grad_kernel(Dims n, const loc_t* __restrict__ loc,
@@ -276,6 +373,10 @@ at::Tensor order_by_cell(const Dims& n, const loc_t* loc, int64_t count, int64_t
   return sorted.second;
 }
 
+bool cell_ordered(const at::Tensor& value) {
+  return value.size(3) * value.element_size() >= kCellOrderBytes;
+}
+
 at::Tensor deformable_gather_cuda(const at::Tensor& value, const at::Tensor& loc,
                                   const std::optional<at::Tensor>& weight) {
   check_device(value, kForward, "value", c10::DeviceType::CUDA);
@@ -293,9 +394,10 @@ at::Tensor deformable_gather_cuda(const at::Tensor& value, const at::Tensor& loc
       const scalar_t* l = loc.const_data_ptr<scalar_t>();
       const scalar_t* w = weight ? weight->const_data_ptr<scalar_t>() : nullptr;
       value_t* o = out.mutable_data_ptr<value_t>();
-      // Queries in the order of their first sample's cell.
-      const at::Tensor order = order_by_cell(n, l, n.B * n.Q, n.K, loc.options(), stream);
-      const int64_t* ord = order.const_data_ptr<int64_t>();
+      // Cell order: queries by their first sample's cell.
+      at::Tensor order;
+      if (cell_ordered(value)) order = order_by_cell(n, l, n.B * n.Q, n.K, loc.options(), stream);
+      const int64_t* ord = order.defined() ? order.const_data_ptr<int64_t>() : nullptr;
       auto launch = [&](auto vec) {
         constexpr int V = decltype(vec)::value;
         const int lanes = lanes_for(n.C / V);
@@ -312,6 +414,61 @@ at::Tensor deformable_gather_cuda(const at::Tensor& value, const at::Tensor& loc
   return out;
 }
 
+// Cell order: sort, key starts, the per-cell reduction, then grad_loc / grad_weight per sample.
+template <typename value_t, typename loc_t>
+void backward_by_cell(const Dims& n, const value_t* g, const value_t* v, const loc_t* l,
+                      const loc_t* w, value_t* gv, loc_t* gl, loc_t* gw,
+                      const at::TensorOptions& opts, cudaStream_t stream) {
+  using acc_t = at::opmath_type<value_t>;
+  const int64_t samples = n.B * n.Q * n.K;
+  const bool want_dots = gl || gw;
+  at::Tensor dots = at::zeros({want_dots ? samples : 0, 4},
+                              opts.dtype(c10::CppTypeToScalarType<acc_t>::value));
+  acc_t* d = want_dots ? dots.mutable_data_ptr<acc_t>() : nullptr;
+  at::Tensor keys;
+  const at::Tensor order = order_by_cell(n, l, samples, 1, opts, stream, &keys);
+  at::Tensor starts = at::empty({n.num_keys() + 1}, opts.dtype(at::kLong));
+  starts_kernel<<<blocks_for(n.num_keys() + 1), kThreads, 0, stream>>>(
+      keys.const_data_ptr<int64_t>(), samples, n.num_keys(), starts.mutable_data_ptr<int64_t>());
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  auto launch = [&](auto vec) {
+    constexpr int V = decltype(vec)::value;
+    const int lanes = lanes_for(n.C / V);
+    cell_backward_kernel<value_t, loc_t, V>
+        <<<blocks_for(n.B * n.H * n.W * lanes), kThreads, 0, stream>>>(
+            n, lanes, g, v, l, w, keys.const_data_ptr<int64_t>(), order.const_data_ptr<int64_t>(),
+            starts.const_data_ptr<int64_t>(), gv, d);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  };
+  if (can_vectorize<value_t>(n.C, {g, v, gv}))
+    launch(std::integral_constant<int, 16 / sizeof(value_t)>{});
+  else
+    launch(std::integral_constant<int, 1>{});
+  if (want_dots) {
+    sample_grad_kernel<loc_t, acc_t><<<blocks_for(samples), kThreads, 0, stream>>>(n, l, w, d, gl, gw);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  }
+}
+
+// Input order: one pass over the samples, grad_value accumulated by atomics in `acc`.
+template <typename value_t, typename loc_t>
+void backward_by_sample(const Dims& n, const value_t* g, const value_t* v, const loc_t* l,
+                        const loc_t* w, at::opmath_type<value_t>* acc, loc_t* gl, loc_t* gw,
+                        cudaStream_t stream) {
+  auto launch = [&](auto vec) {
+    constexpr int V = decltype(vec)::value;
+    const int lanes = lanes_for(n.C / V);
+    const int64_t warps = (n.B * n.Q * n.K + 32 / lanes - 1) / (32 / lanes);
+    sample_backward_kernel<value_t, loc_t, V><<<blocks_for(warps * 32), kThreads, 0, stream>>>(
+        n, lanes, g, v, l, w, acc, gl, gw);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  };
+  if (can_vectorize<value_t>(n.C, {g, v, acc}))
+    launch(std::integral_constant<int, 16 / sizeof(value_t)>{});
+  else
+    launch(std::integral_constant<int, 1>{});
+}
+
 std::tuple<at::Tensor, at::Tensor, at::Tensor> deformable_gather_backward_cuda(
     const at::Tensor& grad_out, const at::Tensor& value, const at::Tensor& loc,
     const std::optional<at::Tensor>& weight, std::array<bool, 3> output_mask) {
@@ -321,63 +478,45 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> deformable_gather_backward_cuda(
   const c10::cuda::CUDAGuard guard(value.device());
   cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   const Dims n = dims_of(value, loc);
-  const int64_t samples = n.B * n.Q * n.K;
-  const bool want_dots = output_mask[1] || output_mask[2];
-  at::Tensor grad_value = output_mask[0] ? at::empty(value.sizes(), value.options())
-                                         : at::empty({0}, value.options());
+  const bool by_cell = cell_ordered(value);
+  const at::ScalarType acc_type = value.scalar_type() == at::kDouble ? at::kDouble : at::kFloat;
+  // The cell order writes every grad_value row once; the input order accumulates into zeros, in
+  // float32 for reduced-precision maps.
+  at::Tensor grad_value =
+      !output_mask[0] ? at::empty({0}, value.options())
+      : by_cell       ? at::empty(value.sizes(), value.options())
+                      : at::zeros(value.sizes(), value.options().dtype(acc_type));
   at::Tensor grad_loc =
       output_mask[1] ? at::empty(loc.sizes(), loc.options()) : at::empty({0}, loc.options());
   at::Tensor grad_weight = output_mask[2] ? at::empty({n.B, n.Q, n.K}, loc.options())
                                           : at::empty({0}, loc.options());
-  const bool empty = samples == 0 || n.C == 0;
-  if (empty) {
+  if (n.B * n.Q * n.K == 0 || n.C == 0) {
     // No sample (or no channel) reaches the map: every gradient is zero.
     grad_value.zero_();
     grad_loc.zero_();
     grad_weight.zero_();
-  }
-  if (empty || !(output_mask[0] || want_dots)) return {grad_value, grad_loc, grad_weight};
-  const at::ScalarType acc_type = value.scalar_type() == at::kDouble ? at::kDouble : at::kFloat;
-  at::Tensor dots = want_dots ? at::zeros({samples, 4}, value.options().dtype(acc_type))
-                              : at::empty({0}, value.options().dtype(acc_type));
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, value.scalar_type(), kBackward, [&] {
-    using value_t = scalar_t;
-    using acc_t = at::opmath_type<value_t>;
-    AT_DISPATCH_FLOATING_TYPES(loc.scalar_type(), kBackward, [&] {
-      const value_t* g = grad_out.const_data_ptr<value_t>();
-      const value_t* v = value.const_data_ptr<value_t>();
-      const scalar_t* l = loc.const_data_ptr<scalar_t>();
-      const scalar_t* w = weight ? weight->const_data_ptr<scalar_t>() : nullptr;
-      value_t* gv = output_mask[0] ? grad_value.mutable_data_ptr<value_t>() : nullptr;
-      acc_t* d = want_dots ? dots.mutable_data_ptr<acc_t>() : nullptr;
-      at::Tensor keys;
-      const at::Tensor order = order_by_cell(n, l, samples, 1, loc.options(), stream, &keys);
-      at::Tensor starts = at::empty({n.num_keys() + 1}, loc.options().dtype(at::kLong));
-      starts_kernel<<<blocks_for(n.num_keys() + 1), kThreads, 0, stream>>>(
-          keys.const_data_ptr<int64_t>(), samples, n.num_keys(), starts.mutable_data_ptr<int64_t>());
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-      auto launch = [&](auto vec) {
-        constexpr int V = decltype(vec)::value;
-        const int lanes = lanes_for(n.C / V);
-        cell_backward_kernel<value_t, scalar_t, V>
-            <<<blocks_for(n.B * n.H * n.W * lanes), kThreads, 0, stream>>>(
-                n, lanes, g, v, l, w, keys.const_data_ptr<int64_t>(),
-                order.const_data_ptr<int64_t>(), starts.const_data_ptr<int64_t>(), gv, d);
-        C10_CUDA_KERNEL_LAUNCH_CHECK();
-      };
-      if (can_vectorize<value_t>(n.C, {g, v, gv}))
-        launch(std::integral_constant<int, 16 / sizeof(value_t)>{});
-      else
-        launch(std::integral_constant<int, 1>{});
-      if (want_dots) {
-        sample_grad_kernel<scalar_t, acc_t><<<blocks_for(samples), kThreads, 0, stream>>>(
-            n, l, w, d, output_mask[1] ? grad_loc.mutable_data_ptr<scalar_t>() : nullptr,
-            output_mask[2] ? grad_weight.mutable_data_ptr<scalar_t>() : nullptr);
-        C10_CUDA_KERNEL_LAUNCH_CHECK();
-      }
+  } else if (output_mask[0] || output_mask[1] || output_mask[2]) {
+    AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, value.scalar_type(), kBackward, [&] {
+      using value_t = scalar_t;
+      using acc_t = at::opmath_type<value_t>;
+      AT_DISPATCH_FLOATING_TYPES(loc.scalar_type(), kBackward, [&] {
+        const value_t* g = grad_out.const_data_ptr<value_t>();
+        const value_t* v = value.const_data_ptr<value_t>();
+        const scalar_t* l = loc.const_data_ptr<scalar_t>();
+        const scalar_t* w = weight ? weight->const_data_ptr<scalar_t>() : nullptr;
+        scalar_t* gl = output_mask[1] ? grad_loc.mutable_data_ptr<scalar_t>() : nullptr;
+        scalar_t* gw = output_mask[2] ? grad_weight.mutable_data_ptr<scalar_t>() : nullptr;
+        if (by_cell) {
+          value_t* gv = output_mask[0] ? grad_value.mutable_data_ptr<value_t>() : nullptr;
+          backward_by_cell<value_t, scalar_t>(n, g, v, l, w, gv, gl, gw, loc.options(), stream);
+        } else {
+          acc_t* acc = output_mask[0] ? grad_value.mutable_data_ptr<acc_t>() : nullptr;
+          backward_by_sample<value_t, scalar_t>(n, g, v, l, w, acc, gl, gw, stream);
+        }
+      });
     });
-  });
-  return {grad_value, grad_loc, grad_weight};
+  }
+  return {grad_value.to(value.scalar_type()), grad_loc, grad_weight};
 }
 
 }  // namespace

@@ -255,9 +255,10 @@ def test_backward_computes_each_wanted_gradient_alone(device, gen, mask):
             torch.testing.assert_close(one, all_three, rtol=1e-6, atol=1e-6)
 
 
-# Thousands of samples per cell of a tiny map, with C below, at and above one warp's vector width
-# (33: unaligned rows, 128, 256: several vectors per lane).
-@pytest.mark.parametrize("C", [33, 128, 256])
+# Thousands of samples per cell of a tiny map (float64). On CUDA, C = 16 (128-byte rows) takes the
+# input-order path with atomics, the others the cell-ordered segmented reduction: 33 unaligned
+# rows, 128 one vector per lane, 256 several vectors per lane.
+@pytest.mark.parametrize("C", [16, 33, 128, 256])
 def test_crowded_cells_match_reference(device, gen, C):
     value, loc, weight = make_inputs(2, 2, 3, C, 3000, 2, dtype=torch.float64,
                                      loc_dtype=torch.float64, device=device, gen=gen)
@@ -269,7 +270,8 @@ def test_crowded_cells_match_reference(device, gen, C):
 
 
 @cuda_only
-def test_cuda_backward_is_deterministic(gen):
+def test_cuda_backward_of_wide_rows_is_deterministic(gen):
+    # 512-byte rows take the cell order, whose sums run in a fixed order (no atomics).
     value, loc, weight = make_inputs(1, 8, 10, 128, 20000, 2, device="cuda", gen=gen)
     grad_out = random_grad(value, loc, gen)
     one, two = (output_and_grads(uno_ext.deformable_gather, value, loc, weight, grad_out)
