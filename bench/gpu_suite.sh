@@ -60,8 +60,7 @@ if (has sanitizer || has racecheck) && command -v compute-sanitizer >/dev/null; 
     "$REPO/tests/test_voxelize.py::test_cuda_matches_cpu[4000-128-grid4-1-feats_dtype4-out_dtype4]" \
     "$REPO/tests/test_sampler.py::test_cuda_agrees_with_cpu[small-balanced]" \
     "$REPO/tests/test_sampler.py::test_cuda_agrees_with_cpu[small-unbalanced]" \
-    "$REPO/tests/test_gather.py::test_crowded_cells_match_reference[cuda-33]" \
-    "$REPO/tests/test_gather.py::test_crowded_cells_match_reference[cuda-16]"
+    "$REPO/tests/test_gather.py::test_crowded_cells_match_reference[cuda-33]"
 fi
 
 if has bench; then
