@@ -129,7 +129,7 @@ def test_uno_eval_runs_on_a_real_dataset_root(tmp_path):
     root = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "av2_sensor_sample"
     if not root.exists():
         pytest.skip("the Argoverse 2 sample log is not in ../shared/data")
-    av2 = TINY[:-2] + ["data.dataset=av2", f"data.root={root}",
+    av2 = TINY[:-2] + ["data.dataset=av2", f"data.root={root}", "data.batch_size=1",
                        "data.options={window: {history: 1, interval_s: 0.1, horizon_s: 0.1}}"]
     build_trainer(load_config("small", av2 + [f"run.out_dir={tmp_path / 'uno'}"])).fit()
     main(["eval", "--checkpoint", str(tmp_path / "uno" / "checkpoint.pt"), "--out", str(tmp_path / "eval"),
