@@ -28,8 +28,17 @@ def gen(request):
 
 cuda_only = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 
-# The real Argoverse 2 sample, in ../shared/data next to the repository (UNO_AV2_SAMPLE overrides).
-AV2_SAMPLE = Path(os.environ.get(
-    "UNO_AV2_SAMPLE", Path(__file__).resolve().parents[2] / "shared" / "data" / "av2_sensor_sample"))
+
+def _av2_sample() -> Path:
+    """The real Argoverse 2 sample: $UNO_AV2_SAMPLE, else ../shared/data next to the repository, else
+    the workplace's /work/shared/data (clones elsewhere, as CI's may be)."""
+    if "UNO_AV2_SAMPLE" in os.environ:
+        return Path(os.environ["UNO_AV2_SAMPLE"])
+    candidates = [Path(__file__).resolve().parents[2] / "shared" / "data" / "av2_sensor_sample",
+                  Path("/work/shared/data/av2_sensor_sample")]
+    return next((p for p in candidates if p.is_dir()), candidates[0])
+
+
+AV2_SAMPLE = _av2_sample()
 needs_av2_sample = pytest.mark.skipif(not AV2_SAMPLE.is_dir(),
                                       reason=f"the Argoverse 2 sample is not at {AV2_SAMPLE}")

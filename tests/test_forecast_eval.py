@@ -3,7 +3,6 @@ protocols (or the one ``--mode`` names), written as Markdown and JSON with the s
 scoring of ``evaluate_forecasts`` (one prediction per window, every protocol); the Markdown tables."""
 
 import json
-from pathlib import Path
 
 import pytest
 import torch
@@ -11,6 +10,8 @@ import torch
 from uno.cli import main
 from uno.eval import forecast
 from uno.train import build_trainer, load_config
+
+from conftest import AV2_SAMPLE, needs_av2_sample
 
 TINY = ["optim.total_steps=1", "optim.warmup_steps=0", "loss.n_pos=256", "loss.n_neg=256",
         "run.progress=false", "run.checkpoint_every=1", "data.options.logs=1",
@@ -124,11 +125,10 @@ def test_markdown_tables_rows_in_paper_order_best_in_bold_horizons_in_time_order
     assert "| method | 0.5s | 1.0s | 3.0s |" in md
 
 
+@needs_av2_sample
 def test_uno_eval_runs_on_a_real_dataset_root(tmp_path):
     """The same command on an Argoverse 2 root (the shared sample log): --eval-root is the split scored."""
-    root = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "av2_sensor_sample"
-    if not root.exists():
-        pytest.skip("the Argoverse 2 sample log is not in ../shared/data")
+    root = AV2_SAMPLE
     av2 = TINY[:-2] + ["data.dataset=av2", f"data.root={root}", "data.batch_size=1",
                        "data.options={window: {history: 1, interval_s: 0.1, horizon_s: 0.1}}"]
     build_trainer(load_config("small", av2 + [f"run.out_dir={tmp_path / 'uno'}"])).fit()
