@@ -245,6 +245,20 @@ __global__ void cell_backward_kernel(Dims n, int lanes, const value_t* __restric
   }
 }
 
+// Writes sample s's grad_loc and grad_weight (either pointer may be null; zeros off the map).
+template <typename acc_t, typename loc_t>
+__device__ __forceinline__ void store_sample_grad(const Bilinear<acc_t>& bl, const acc_t (&d)[4],
+                                                  acc_t ws, int64_t s, loc_t* grad_loc,
+                                                  loc_t* grad_weight) {
+  gather::SampleGrad<acc_t> sg{0, 0, 0};
+  if (bl.any) sg = gather::sample_grad(bl, d, ws);
+  if (grad_loc) {
+    grad_loc[2 * s] = static_cast<loc_t>(sg.x);
+    grad_loc[2 * s + 1] = static_cast<loc_t>(sg.y);
+  }
+  if (grad_weight) grad_weight[s] = static_cast<loc_t>(sg.weight);
+}
+
 // Input order: one group per sample (b, q, k). grad_value is the accumulator (null: not wanted);
 // grad_loc and grad_weight may be null too. The loop bound is uniform per warp so every lane
 // reaches the shuffles.
@@ -300,15 +314,7 @@ __global__ void sample_backward_kernel(Dims n, int lanes, const value_t* __restr
     for (int j = 0; j < 4; ++j)
       for (int offset = lanes / 2; offset > 0; offset /= 2)
         d[j] += __shfl_xor_sync(0xffffffffu, d[j], offset);
-    if (s < samples && sub == 0) {
-      gather::SampleGrad<acc_t> sg{0, 0, 0};
-      if (bl.any) sg = gather::sample_grad(bl, d, ws);
-      if (grad_loc) {
-        grad_loc[2 * s] = static_cast<loc_t>(sg.x);
-        grad_loc[2 * s + 1] = static_cast<loc_t>(sg.y);
-      }
-      if (grad_weight) grad_weight[s] = static_cast<loc_t>(sg.weight);
-    }
+    if (s < samples && sub == 0) store_sample_grad(bl, d, ws, s, grad_loc, grad_weight);
   }
 }
 
@@ -323,13 +329,7 @@ __global__ void sample_grad_kernel(Dims n, const loc_t* __restrict__ loc,
     const Bilinear<acc_t> bl = bilinear_at<acc_t>(loc[2 * s], loc[2 * s + 1], n.H, n.W);
     const acc_t d[4] = {dots[4 * s], dots[4 * s + 1], dots[4 * s + 2], dots[4 * s + 3]};
     const acc_t ws = weight ? static_cast<acc_t>(weight[s]) : acc_t(1);
-    gather::SampleGrad<acc_t> sg{0, 0, 0};
-    if (bl.any) sg = gather::sample_grad(bl, d, ws);
-    if (grad_loc) {
-      grad_loc[2 * s] = static_cast<loc_t>(sg.x);
-      grad_loc[2 * s + 1] = static_cast<loc_t>(sg.y);
-    }
-    if (grad_weight) grad_weight[s] = static_cast<loc_t>(sg.weight);
+    store_sample_grad(bl, d, ws, s, grad_loc, grad_weight);
   }
 }
 
