@@ -35,19 +35,21 @@ def train(out: Path, gpus: int, steps: int, *overrides: str) -> Path:
     return out / "tb"
 
 
-def scalars(tb: Path, tag: str) -> list:
+def scalars(tb: Path) -> dict:
+    """Rank 0's logged values, by tag without the ``train/`` prefix."""
     acc = EventAccumulator(str(tb))
     acc.Reload()
-    return [e.value for e in acc.Scalars(f"train/{tag}")]
+    return {tag[len("train/"):]: [e.value for e in acc.Scalars(tag)]
+            for tag in acc.Tags()["scalars"] if tag.startswith("train/")}
 
 
 def scaling_table(out: Path, counts: list, steps: int) -> list:
     rows = []
     for n in counts:
-        tb = train(out / f"gpus_{n}", n, steps, "data.batch_size=1")
-        step_s = statistics.median(scalars(tb, "step_time_s")[1:])
-        rate = statistics.median(scalars(tb, "samples_per_s")[1:])
-        rows.append((n, step_s, rate, max(scalars(tb, "peak_memory_gib"))))
+        logged = scalars(train(out / f"gpus_{n}", n, steps, "data.batch_size=1"))
+        step_s = statistics.median(logged["step_time_s"][1:])
+        rate = statistics.median(logged["samples_per_s"][1:])
+        rows.append((n, step_s, rate, max(logged["peak_memory_gib"])))
     base = rows[0][2] / rows[0][0]
     lines = ["| GPUs | global batch | step time (s) | samples/s | scaling efficiency | peak memory / GPU (GiB) |",
              "|---|---|---|---|---|---|"]
@@ -56,9 +58,9 @@ def scaling_table(out: Path, counts: list, steps: int) -> list:
 
 
 def curves_table(out: Path, n: int, steps: int) -> list:
-    many = scalars(train(out / f"curve_{n}gpus", n, steps, "data.batch_size=1"), "loss")
+    many = scalars(train(out / f"curve_{n}gpus", n, steps, "data.batch_size=1"))["loss"]
     one = scalars(train(out / f"curve_1gpu_accum{n}", 1, steps, "data.batch_size=1",
-                        f"optim.accumulation={n}"), "loss")
+                        f"optim.accumulation={n}"))["loss"]
     lines = [f"| step | loss, {n} GPUs x batch 1 | loss, 1 GPU x {n} accumulated | difference |",
              "|---|---|---|---|"]
     lines += [f"| {(i + 1) * LOG_EVERY} | {a:.4f} | {b:.4f} | {a - b:+.4f} |"

@@ -25,8 +25,8 @@ using gather::Bilinear;
 using gather::bilinear_at;
 using gather::corner_offset;
 
-constexpr const char* kForward = "deformable_gather";
-constexpr const char* kBackward = "deformable_gather_backward";
+using gather::kBackward;
+using gather::kForward;
 constexpr int64_t kRowsPerBand = 4;
 
 // acc[c] += a * row[c]

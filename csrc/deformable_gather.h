@@ -31,6 +31,10 @@
 namespace uno {
 namespace gather {
 
+// Op names, for error messages and dispatch labels (CPU and CUDA).
+constexpr const char* kForward = "deformable_gather";
+constexpr const char* kBackward = "deformable_gather_backward";
+
 // The four corners of a sample in the order (x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1):
 // bit 0 of the corner index steps x, bit 1 steps y.
 template <typename acc_t>

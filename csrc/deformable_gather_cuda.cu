@@ -38,8 +38,8 @@ using gather::Bilinear;
 using gather::bilinear_at;
 using gather::corner_offset;
 
-constexpr const char* kForward = "deformable_gather";
-constexpr const char* kBackward = "deformable_gather_backward";
+using gather::kBackward;
+using gather::kForward;
 constexpr int kThreads = 256;
 constexpr int64_t kMaxBlocks = int64_t(1) << 20;  // grid-stride loops cover the rest
 constexpr int64_t kCellOrderBytes = 256;          // rows at least this wide take the cell order
@@ -333,13 +333,17 @@ __global__ void sample_grad_kernel(Dims n, const loc_t* __restrict__ loc,
   }
 }
 
-// Channels per vector: 16 bytes when C and every row pointer allow it, else 1.
-template <typename value_t>
-bool can_vectorize(int64_t C, std::initializer_list<const void*> ptrs) {
-  constexpr int64_t V = 16 / sizeof(value_t);
+// Calls f(std::integral_constant<int, V>) with V channels per vector: 16 bytes when C and every row
+// pointer allow it, else 1.
+template <typename value_t, typename F>
+void with_vector_width(int64_t C, std::initializer_list<const void*> ptrs, F&& f) {
+  constexpr int V = 16 / sizeof(value_t);
   bool ok = C % V == 0;
   for (const void* p : ptrs) ok = ok && reinterpret_cast<uintptr_t>(p) % 16 == 0;
-  return ok;
+  if (ok)
+    f(std::integral_constant<int, V>{});
+  else
+    f(std::integral_constant<int, 1>{});
 }
 
 int lanes_for(int64_t vectors) {
@@ -357,20 +361,17 @@ Dims dims_of(const at::Tensor& value, const at::Tensor& loc) {
   return {value.size(0), value.size(1), value.size(2), value.size(3), loc.size(1), loc.size(2)};
 }
 
-// Indices 0..count-1 of the samples s = i * step, in the order of their keys; with `keys_sorted`,
-// also the sorted keys.
+// {sorted keys, indices 0..count-1} of the samples s = i * step, in the order of their keys.
 template <typename loc_t>
-at::Tensor order_by_cell(const Dims& n, const loc_t* loc, int64_t count, int64_t step,
-                         const at::TensorOptions& opts, cudaStream_t stream,
-                         at::Tensor* keys_sorted = nullptr) {
+std::pair<at::Tensor, at::Tensor> sort_by_cell(const Dims& n, const loc_t* loc, int64_t count,
+                                               int64_t step, const at::TensorOptions& opts,
+                                               cudaStream_t stream) {
   at::Tensor keys = at::empty({count}, opts.dtype(at::kLong));
   at::Tensor index = at::empty({count}, opts.dtype(at::kLong));
   keys_kernel<loc_t><<<blocks_for(count), kThreads, 0, stream>>>(
       n, count, step, loc, keys.mutable_data_ptr<int64_t>(), index.mutable_data_ptr<int64_t>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();
-  auto sorted = sort_pairs_by_key(keys, index, n.num_keys(), stream);
-  if (keys_sorted) *keys_sorted = sorted.first;
-  return sorted.second;
+  return sort_pairs_by_key(keys, index, n.num_keys(), stream);
 }
 
 bool cell_ordered(const at::Tensor& value) {
@@ -396,19 +397,16 @@ at::Tensor deformable_gather_cuda(const at::Tensor& value, const at::Tensor& loc
       value_t* o = out.mutable_data_ptr<value_t>();
       // Cell order: queries by their first sample's cell.
       at::Tensor order;
-      if (cell_ordered(value)) order = order_by_cell(n, l, n.B * n.Q, n.K, loc.options(), stream);
+      if (cell_ordered(value))
+        order = sort_by_cell(n, l, n.B * n.Q, n.K, loc.options(), stream).second;
       const int64_t* ord = order.defined() ? order.const_data_ptr<int64_t>() : nullptr;
-      auto launch = [&](auto vec) {
+      with_vector_width<value_t>(n.C, {v, o}, [&](auto vec) {
         constexpr int V = decltype(vec)::value;
         const int lanes = lanes_for(n.C / V);
         forward_kernel<value_t, scalar_t, V>
             <<<blocks_for(n.B * n.Q * lanes), kThreads, 0, stream>>>(n, lanes, v, l, w, ord, o);
         C10_CUDA_KERNEL_LAUNCH_CHECK();
-      };
-      if (can_vectorize<value_t>(n.C, {v, o}))
-        launch(std::integral_constant<int, 16 / sizeof(value_t)>{});
-      else
-        launch(std::integral_constant<int, 1>{});
+      });
     });
   });
   return out;
@@ -425,13 +423,13 @@ void backward_by_cell(const Dims& n, const value_t* g, const value_t* v, const l
   at::Tensor dots = at::zeros({want_dots ? samples : 0, 4},
                               opts.dtype(c10::CppTypeToScalarType<acc_t>::value));
   acc_t* d = want_dots ? dots.mutable_data_ptr<acc_t>() : nullptr;
-  at::Tensor keys;
-  const at::Tensor order = order_by_cell(n, l, samples, 1, opts, stream, &keys);
+  at::Tensor keys, order;
+  std::tie(keys, order) = sort_by_cell(n, l, samples, 1, opts, stream);
   at::Tensor starts = at::empty({n.num_keys() + 1}, opts.dtype(at::kLong));
   starts_kernel<<<blocks_for(n.num_keys() + 1), kThreads, 0, stream>>>(
       keys.const_data_ptr<int64_t>(), samples, n.num_keys(), starts.mutable_data_ptr<int64_t>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();
-  auto launch = [&](auto vec) {
+  with_vector_width<value_t>(n.C, {g, v, gv}, [&](auto vec) {
     constexpr int V = decltype(vec)::value;
     const int lanes = lanes_for(n.C / V);
     cell_backward_kernel<value_t, loc_t, V>
@@ -439,11 +437,7 @@ void backward_by_cell(const Dims& n, const value_t* g, const value_t* v, const l
             n, lanes, g, v, l, w, keys.const_data_ptr<int64_t>(), order.const_data_ptr<int64_t>(),
             starts.const_data_ptr<int64_t>(), gv, d);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
-  };
-  if (can_vectorize<value_t>(n.C, {g, v, gv}))
-    launch(std::integral_constant<int, 16 / sizeof(value_t)>{});
-  else
-    launch(std::integral_constant<int, 1>{});
+  });
   if (want_dots) {
     sample_grad_kernel<loc_t, acc_t><<<blocks_for(samples), kThreads, 0, stream>>>(n, l, w, d, gl, gw);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
@@ -455,18 +449,14 @@ template <typename value_t, typename loc_t>
 void backward_by_sample(const Dims& n, const value_t* g, const value_t* v, const loc_t* l,
                         const loc_t* w, at::opmath_type<value_t>* acc, loc_t* gl, loc_t* gw,
                         cudaStream_t stream) {
-  auto launch = [&](auto vec) {
+  with_vector_width<value_t>(n.C, {g, v, acc}, [&](auto vec) {
     constexpr int V = decltype(vec)::value;
     const int lanes = lanes_for(n.C / V);
     const int64_t warps = (n.B * n.Q * n.K + 32 / lanes - 1) / (32 / lanes);
     sample_backward_kernel<value_t, loc_t, V><<<blocks_for(warps * 32), kThreads, 0, stream>>>(
         n, lanes, g, v, l, w, acc, gl, gw);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
-  };
-  if (can_vectorize<value_t>(n.C, {g, v, acc}))
-    launch(std::integral_constant<int, 16 / sizeof(value_t)>{});
-  else
-    launch(std::integral_constant<int, 1>{});
+  });
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> deformable_gather_backward_cuda(
