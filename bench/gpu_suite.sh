@@ -4,7 +4,7 @@
 # paper-preset training step. Results go to $OUT (default bench/out): results.md (tables),
 # tests.txt, sanitizer.txt, build.txt.
 #   usage: bash bench/gpu_suite.sh [STAGE ...]   stages: build tests sanitizer bench train (default: all),
-#   and scaling (multi-GPU torchrun runs, SCALING_ARGS="--gpus 1 2 --curves 300")
+#   profile (bench/profile_ops.py: per-kernel time), and scaling (multi-GPU torchrun runs, SCALING_ARGS="--gpus 1 2 --curves 300")
 #   (sanitizer = memcheck + racecheck; racecheck alone is a stage too)
 #   TESTS="tests/test_gather.py ..." narrows the test stage; BENCHES="gather render" the bench stage.
 set -uo pipefail
@@ -70,6 +70,11 @@ if has bench; then
     echo "" >> "$RES"; echo "## $(basename "$b")" >> "$RES"
     timeout 300 python "$b" --device cuda --markdown 2>&1 | tee -a "$RES"
   done
+fi
+
+if has profile; then  # where the time goes, per kernel (not in the default stages)
+  echo "== profile"
+  timeout 300 python "$REPO/bench/profile_ops.py" 2>&1 | tee "$OUT/profile.txt" | grep "^## "
 fi
 
 if has scaling; then  # torchrun over the GPUs present (bench/scaling.py); not in the default stages
