@@ -12,6 +12,8 @@ grad_weight written (backward).
     python bench/bench_gather.py [--device cpu|cuda] [--threads N] [--scale S] [--markdown]
 """
 
+import functools
+import operator
 import pathlib
 import sys
 
@@ -89,8 +91,13 @@ def bytes_moved(levels, backward):
     return total
 
 
+def summed(fn, levels):
+    """fn over the levels, summed (one level: its output itself, with no extra pass over it)."""
+    return functools.reduce(operator.add, (fn(*level) for level in levels))
+
+
 def forward_of(fn, levels):
-    return lambda: sum(fn(*level) for level in levels)
+    return lambda: summed(fn, levels)
 
 
 def forward_backward_of(fn, levels):
@@ -100,8 +107,7 @@ def forward_backward_of(fn, levels):
     grad = grad.to(value.dtype)
 
     def run():
-        out = sum(fn(*level) for level in levels)
-        return torch.autograd.grad(out, leaves, grad)
+        return torch.autograd.grad(summed(fn, levels), leaves, grad)
 
     return run
 

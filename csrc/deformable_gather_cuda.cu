@@ -3,17 +3,18 @@
 // A group of L lanes (L a power of two <= 32, enough for one 16-byte vector of channels per lane
 // when C allows) owns one query, sample or map cell, so a C = 128 float32 row is one coalesced
 // 512-byte access per warp and small C (multi-scale attention heads of 16 channels) packs several
-// groups into a warp. The forward sums a query's K samples in float32 registers and writes its
-// output row once. Two orders of work:
+// groups into a warp. A block works on a contiguous range of queries (or sorted samples), so map
+// rows that neighbouring queries share are read once into its SM's L1. The forward sums a query's
+// K samples in float32 registers and writes its output row once. Two orders of work:
 //  - cell order, for wide rows (>= kCellOrderBytes: the decoder's 128 channels), whose queries
 //    come in random order: each sample's key is the cell of its top-left corner and a CUB radix
-//    sort orders the queries (forward, by their first sample) and the samples (backward), so
-//    neighbouring warps reuse map rows from L2. The backward is then a segmented reduction with
-//    no atomics: each cell's group visits the samples of the four keys whose corners include it
-//    (contiguous after the sort), sums their weighted grad_out rows in registers and writes its
-//    grad_value row once, in the value dtype (deterministic); the same pass stores each (sample,
-//    corner) dot product <grad_out row, value row>, which a per-sample kernel turns into grad_loc
-//    and grad_weight.
+//    sort orders the queries (forward, by their first sample) and the samples (backward). The
+//    backward cuts the sorted samples into chunks of kChunk; a group walks its chunk once, reading
+//    each grad_out row once, and keeps in registers the four corner rows' weighted sums of the
+//    current key's run (flushed as partial rows when the key changes) and the four corner dot
+//    products of each sample (grad_loc and grad_weight, written directly). A second kernel sums,
+//    for every map cell, the partial rows of the runs whose corners include it, in a fixed order,
+//    and writes grad_value once in the value dtype: no atomics, deterministic.
 //  - input order, for narrow rows (attention heads, whose queries come in raster order already,
 //    so sorting costs more than it saves): one group per sample, grad_value by vector atomics into
 //    a float32 (float64) buffer, grad_loc and grad_weight from four dot products reduced across
@@ -31,6 +32,8 @@
 
 #include <algorithm>
 
+#include <cub/device/device_scan.cuh>
+
 namespace uno {
 namespace {
 
@@ -43,6 +46,10 @@ using gather::kForward;
 constexpr int kThreads = 256;
 constexpr int64_t kMaxBlocks = int64_t(1) << 20;  // grid-stride loops cover the rest
 constexpr int64_t kCellOrderBytes = 256;          // rows at least this wide take the cell order
+constexpr int64_t kBlockQueries = 256;            // contiguous queries per block (forward)
+constexpr int kChunk = 64;                        // sorted samples per group (cell-order backward)
+constexpr int kLoads = 4;                         // grad_out rows in flight per group (same)
+constexpr int kChunkThreads = 128;                // block size of the cell-order backward
 
 // p[i] += a[i] for i < V; float4 atomics on sm_90 and later, where V and the row stride allow.
 template <int V>
@@ -75,6 +82,9 @@ struct Dims {
   UNO_HD int64_t key(int64_t b, int64_t y0, int64_t x0) const {
     return (b * (H + 1) + y0 + 1) * (W + 1) + x0 + 1;
   }
+  UNO_HD int64_t key_x0(int64_t k) const { return k % (W + 1) - 1; }
+  UNO_HD int64_t key_y0(int64_t k) const { return (k / (W + 1)) % (H + 1) - 1; }
+  UNO_HD int64_t key_b(int64_t k) const { return k / ((W + 1) * (H + 1)); }
 };
 
 // keys[i], index[i] = i for the sample s = i * step (step K: a query's first sample); samples
@@ -111,10 +121,11 @@ __global__ void forward_kernel(Dims n, int lanes, const value_t* __restrict__ va
                                const int64_t* __restrict__ order, value_t* __restrict__ out) {
   using acc_t = at::opmath_type<value_t>;
   const int64_t queries = n.B * n.Q, vectors = n.C / V;
-  const int64_t thread = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
-  const int64_t stride = int64_t(gridDim.x) * blockDim.x / lanes;
-  const int sub = threadIdx.x % lanes;
-  for (int64_t i = thread / lanes; i < queries; i += stride) {
+  const int sub = threadIdx.x % lanes, groups = blockDim.x / lanes;
+  for (int64_t first = int64_t(blockIdx.x) * kBlockQueries; first < queries;
+       first += int64_t(gridDim.x) * kBlockQueries)
+  for (int64_t i = first + threadIdx.x / lanes; i < min(first + kBlockQueries, queries);
+       i += groups) {
     const int64_t bq = order ? order[i] : i, b = bq / n.Q;
     for (int64_t cv = sub; cv < vectors; cv += lanes) {
       acc_t acc[V];
@@ -149,102 +160,6 @@ __device__ __forceinline__ unsigned group_mask(int lanes) {
   return lanes == 32 ? 0xffffffffu : ((1u << lanes) - 1u) << (lane & ~(lanes - 1));
 }
 
-// Sum of v over the group; every lane of the group calls it.
-template <typename acc_t>
-__device__ __forceinline__ acc_t group_sum(acc_t v, int lanes) {
-  const unsigned mask = group_mask(lanes);
-  for (int offset = lanes / 2; offset > 0; offset /= 2) v += __shfl_xor_sync(mask, v, offset);
-  return v;
-}
-
-// One group per map cell (b, y, x). grad_value (null: not wanted) gets the cell's row; dots (null:
-// not wanted) gets dots[4 s + j] = <grad_out row of s, value row of this cell> for each sample s
-// whose corner j is this cell. The group's lanes first prepare one sample each (index, corner,
-// bilinear weight times sample weight), then all of them use each sample in turn, so the grad_out
-// row loads do not wait on one another's index loads. Loop bounds are uniform within a group, so
-// its lanes reach the shuffles together.
-template <typename value_t, typename loc_t, int V>
-__global__ void cell_backward_kernel(Dims n, int lanes, const value_t* __restrict__ grad_out,
-                                     const value_t* __restrict__ value,
-                                     const loc_t* __restrict__ loc,
-                                     const loc_t* __restrict__ weight,
-                                     const int64_t* __restrict__ keys,
-                                     const int64_t* __restrict__ samples,
-                                     const int64_t* __restrict__ starts,
-                                     value_t* __restrict__ grad_value,
-                                     at::opmath_type<value_t>* __restrict__ dots) {
-  using acc_t = at::opmath_type<value_t>;
-  const int64_t cells = n.B * n.H * n.W, vectors = n.C / V;
-  const int64_t thread = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
-  const int64_t stride = int64_t(gridDim.x) * blockDim.x / lanes;
-  const int sub = threadIdx.x % lanes;
-  const unsigned mask = group_mask(lanes);
-  for (int64_t cell = thread / lanes; cell < cells; cell += stride) {
-    const int64_t x = cell % n.W, y = (cell / n.W) % n.H, b = cell / (n.W * n.H);
-    for (int64_t cv0 = 0; cv0 < vectors; cv0 += lanes) {
-      const int64_t cv = cv0 + sub;
-      const bool active = cv < vectors;
-      acc_t acc[V], here[V];
-#pragma unroll
-      for (int e = 0; e < V; ++e) acc[e] = here[e] = acc_t(0);
-      if (dots && active) {
-        const Pack<value_t, V> p = load_pack<value_t, V>(value + cell * n.C + cv * V);
-#pragma unroll
-        for (int e = 0; e < V; ++e) here[e] = static_cast<acc_t>(p.v[e]);
-      }
-      for (int dy = 0; dy < 2; ++dy) {
-        // Keys (y - dy, x - 1) and (y - dy, x) are adjacent: one contiguous run of samples.
-        const int64_t k = n.key(b, y - dy, x - 1);
-        const int64_t end = starts[k + 2];
-        for (int64_t i0 = starts[k]; i0 < end; i0 += lanes) {
-          int64_t my_s = 0;
-          int my_j = 0;
-          acc_t my_a = 0;
-          if (i0 + sub < end) {
-            my_s = samples[i0 + sub];
-            my_j = 2 * dy + (keys[i0 + sub] == k ? 1 : 0);
-            const Bilinear<acc_t> bl =
-                bilinear_at<acc_t>(loc[2 * my_s], loc[2 * my_s + 1], n.H, n.W);
-            my_a = (weight ? static_cast<acc_t>(weight[my_s]) : acc_t(1)) * bl.w[my_j];
-          }
-          const int count = static_cast<int>(min(int64_t(lanes), end - i0));
-          acc_t my_dot = 0;  // <grad_out row, this cell's row> of this lane's sample
-          for (int t = 0; t < count; ++t) {
-            const int64_t s = __shfl_sync(mask, my_s, t, lanes);
-            const acc_t a = __shfl_sync(mask, my_a, t, lanes);
-            Pack<value_t, V> g;
-            if (active) g = load_pack<value_t, V>(grad_out + (s / n.K) * n.C + cv * V);
-            if (grad_value && active) {
-#pragma unroll
-              for (int e = 0; e < V; ++e) acc[e] += a * static_cast<acc_t>(g.v[e]);
-            }
-            if (dots) {
-              acc_t d = 0;
-              if (active) {
-#pragma unroll
-                for (int e = 0; e < V; ++e) d += static_cast<acc_t>(g.v[e]) * here[e];
-              }
-              d = group_sum(d, lanes);
-              if (sub == t) my_dot = d;
-            }
-          }
-          // One write per (sample, corner); later channel blocks add to the first's.
-          if (dots && sub < count) {
-            acc_t* slot = dots + 4 * my_s + my_j;
-            *slot = cv0 == 0 ? my_dot : *slot + my_dot;
-          }
-        }
-      }
-      if (grad_value && active) {
-        Pack<value_t, V> o;
-#pragma unroll
-        for (int e = 0; e < V; ++e) o.v[e] = static_cast<value_t>(acc[e]);
-        store_pack<value_t, V>(grad_value + cell * n.C + cv * V, o);
-      }
-    }
-  }
-}
-
 // Writes sample s's grad_loc and grad_weight (either pointer may be null; zeros off the map).
 template <typename acc_t, typename loc_t>
 __device__ __forceinline__ void store_sample_grad(const Bilinear<acc_t>& bl, const acc_t (&d)[4],
@@ -257,6 +172,231 @@ __device__ __forceinline__ void store_sample_grad(const Bilinear<acc_t>& bl, con
     grad_loc[2 * s + 1] = static_cast<loc_t>(sg.y);
   }
   if (grad_weight) grad_weight[s] = static_cast<loc_t>(sg.weight);
+}
+
+// Slots of the partial rows of the cell-order backward: the run of one key inside a chunk that
+// starts at sorted position p has slot rank[p] (the index of its key's run among all runs, < R)
+// when p is inside a chunk, and R + p / kChunk when p starts the chunk.
+struct Slots {
+  const int64_t* rank;
+  int64_t R;
+  UNO_HD int64_t of(int64_t p) const { return p % kChunk == 0 ? R + p / kChunk : rank[p]; }
+};
+
+// a[r] for a runtime r < P, by selects (no local-memory array).
+template <int P, typename T>
+__device__ __forceinline__ T pick(const T (&a)[P], int r) {
+  T v = a[0];
+#pragma unroll
+  for (int k = 1; k < P; ++k)
+    if (r == k) v = a[k];
+  return v;
+}
+
+// The group sums of p[0..3] over the L lanes of a group, returned to every lane: two halving
+// exchanges leave each lane one corner's partial sum, a butterfly completes it and four shuffles
+// broadcast the four sums.
+template <int L, typename acc_t>
+__device__ __forceinline__ void group_sum4(acc_t (&p)[4], unsigned mask) {
+  static_assert(L >= 4, "two halving steps need four lanes");
+  const int sub = threadIdx.x % L;
+  const bool hi = sub & (L / 2), lo = sub & (L / 4);
+  acc_t keep0 = hi ? p[2] : p[0], keep1 = hi ? p[3] : p[1];
+  keep0 += __shfl_xor_sync(mask, hi ? p[0] : p[2], L / 2, L);
+  keep1 += __shfl_xor_sync(mask, hi ? p[1] : p[3], L / 2, L);
+  acc_t v = lo ? keep1 : keep0;
+  v += __shfl_xor_sync(mask, lo ? keep0 : keep1, L / 4, L);
+#pragma unroll
+  for (int offset = L / 8; offset > 0; offset /= 2) v += __shfl_xor_sync(mask, v, offset, L);
+#pragma unroll
+  for (int j = 0; j < 4; ++j) p[j] = __shfl_sync(mask, v, (j >> 1) * (L / 2) + (j & 1) * (L / 4), L);
+}
+
+// Cell order, pass 1: one group of L lanes per chunk of kChunk sorted samples (keys sorted, samples
+// their indices). Each lane first prepares kChunk / L samples (index, key, corner weights times the
+// sample weight); the group then walks the chunk in order, loading the next sample's grad_out row
+// while it uses the current one. partial (null: grad_value not wanted) gets, for each run of one
+// key, the four corner rows' sums [slot, 4, C]; grad_loc and grad_weight (either may be null) get
+// each sample's gradients from its four corner dot products. Loop bounds are uniform per group.
+template <typename value_t, typename loc_t, int V, int L>
+__global__ void __launch_bounds__(kChunkThreads) chunk_backward_kernel(Dims n, int64_t count, const value_t* __restrict__ grad_out,
+                                      const value_t* __restrict__ value,
+                                      const loc_t* __restrict__ loc,
+                                      const loc_t* __restrict__ weight,
+                                      const int64_t* __restrict__ keys,
+                                      const int64_t* __restrict__ samples, Slots slots,
+                                      at::opmath_type<value_t>* __restrict__ partial,
+                                      loc_t* __restrict__ grad_loc,
+                                      loc_t* __restrict__ grad_weight) {
+  using acc_t = at::opmath_type<value_t>;
+  constexpr int P = kChunk / L;
+  const int64_t num_keys = n.num_keys(), vectors = n.C / V;
+  const int64_t chunks = (count + kChunk - 1) / kChunk;
+  const int sub = threadIdx.x % L;
+  const unsigned mask = group_mask(L);
+  const bool dots = grad_loc || grad_weight;
+  const int64_t groups = int64_t(gridDim.x) * blockDim.x / L;
+  for (int64_t c = (int64_t(blockIdx.x) * blockDim.x + threadIdx.x) / L; c < chunks; c += groups) {
+    const int64_t base = c * kChunk;
+    const int size = static_cast<int>(min(int64_t(kChunk), count - base));
+    int64_t my_s[P], my_key[P];
+    acc_t my_a[4][P], my_d[4][P];
+#pragma unroll
+    for (int r = 0; r < P; ++r) {
+      const int pos = r * L + sub;
+      my_s[r] = 0;
+      my_key[r] = num_keys;
+#pragma unroll
+      for (int j = 0; j < 4; ++j) my_a[j][r] = my_d[j][r] = acc_t(0);
+      if (pos < size) {
+        my_s[r] = samples[base + pos];
+        my_key[r] = keys[base + pos];
+        const Bilinear<acc_t> bl =
+            bilinear_at<acc_t>(loc[2 * my_s[r]], loc[2 * my_s[r] + 1], n.H, n.W);
+        const acc_t ws = weight ? static_cast<acc_t>(weight[my_s[r]]) : acc_t(1);
+#pragma unroll
+        for (int j = 0; j < 4; ++j) my_a[j][r] = ws * bl.w[j];
+      }
+    }
+    // The sample at chunk position pos, as every lane of the group sees it.
+    auto key_at = [&](int pos) { return __shfl_sync(mask, pick(my_key, pos / L), pos % L, L); };
+    auto row_at = [&](int pos) {
+      return (__shfl_sync(mask, pick(my_s, pos / L), pos % L, L) / n.K) * n.C;
+    };
+    for (int64_t cv0 = 0; cv0 < vectors; cv0 += L) {
+      const int64_t cv = cv0 + sub;
+      const bool active = cv < vectors;
+      acc_t acc[4][V], here[4][V];
+      int64_t run_key = -1, run_first = 0;
+      // Writes the run's four partial rows (corners off the map are never read back).
+      auto flush = [&]() {
+        if (!partial || run_key < 0 || !active) return;
+        acc_t* row = partial + slots.of(run_first) * 4 * n.C + cv * V;
+#pragma unroll
+        for (int j = 0; j < 4; ++j) {
+          Pack<acc_t, V> o;
+#pragma unroll
+          for (int e = 0; e < V; ++e) o.v[e] = acc[j][e];
+          store_pack<acc_t, V>(row + j * n.C, o);
+        }
+      };
+      // kLoads grad_out rows are requested together, then used in turn.
+      for (int pos0 = 0; pos0 < size; pos0 += kLoads) {
+        Pack<value_t, V> g[kLoads];
+#pragma unroll
+        for (int u = 0; u < kLoads; ++u) {
+          const int pos = pos0 + u;
+          if (pos >= size) break;
+          // Every lane of the group takes part in the shuffles; only active ones load.
+          const bool on_map = key_at(pos) < num_keys;
+          const int64_t row = row_at(pos);
+          if (active && on_map) g[u] = load_pack<value_t, V>(grad_out + row + cv * V);
+        }
+#pragma unroll
+        for (int u = 0; u < kLoads; ++u) {
+          const int pos = pos0 + u;
+          const int64_t key = pos < size ? key_at(pos) : num_keys;
+          if (key >= num_keys) break;  // samples off the map sort last
+          if (key != run_key) {
+            flush();
+            run_key = key;
+            run_first = base + pos;
+            const int64_t x0 = n.key_x0(key), y0 = n.key_y0(key), b = n.key_b(key);
+#pragma unroll
+            for (int j = 0; j < 4; ++j) {
+              const int64_t x = x0 + (j & 1), y = y0 + (j >> 1);
+              const bool in = x >= 0 && x < n.W && y >= 0 && y < n.H;
+#pragma unroll
+              for (int e = 0; e < V; ++e) acc[j][e] = here[j][e] = acc_t(0);
+              if (dots && active && in) {
+                const Pack<value_t, V> p =
+                    load_pack<value_t, V>(value + ((b * n.H + y) * n.W + x) * n.C + cv * V);
+#pragma unroll
+                for (int e = 0; e < V; ++e) here[j][e] = static_cast<acc_t>(p.v[e]);
+              }
+            }
+          }
+          const int r = pos / L, t = pos % L;
+          acc_t d[4];
+#pragma unroll
+          for (int j = 0; j < 4; ++j) {
+            const acc_t a = __shfl_sync(mask, pick(my_a[j], r), t, L);
+            d[j] = acc_t(0);
+            if (active) {
+#pragma unroll
+              for (int e = 0; e < V; ++e) {
+                const acc_t ge = static_cast<acc_t>(g[u].v[e]);
+                acc[j][e] += a * ge;
+                d[j] += ge * here[j][e];
+              }
+            }
+          }
+          if (dots) {
+            group_sum4<L>(d, mask);
+            if (sub == t) {
+#pragma unroll
+              for (int q = 0; q < P; ++q)
+                if (q == r) {
+#pragma unroll
+                  for (int j = 0; j < 4; ++j) my_d[j][q] += d[j];
+                }
+            }
+          }
+        }
+      }
+      flush();
+    }
+    if (!dots) continue;
+#pragma unroll
+    for (int r = 0; r < P; ++r) {
+      if (r * L + sub >= size) continue;
+      const int64_t s = my_s[r];
+      const Bilinear<acc_t> bl = bilinear_at<acc_t>(loc[2 * s], loc[2 * s + 1], n.H, n.W);
+      const acc_t ws = weight ? static_cast<acc_t>(weight[s]) : acc_t(1);
+      const acc_t d[4] = {my_d[0][r], my_d[1][r], my_d[2][r], my_d[3][r]};
+      store_sample_grad(bl, d, ws, s, grad_loc, grad_weight);
+    }
+  }
+}
+
+// Cell order, pass 2: one group per map cell (b, y, x) sums, for each corner j, the partial rows
+// of the runs of key (y - j / 2, x - j % 2) (its first run, then one per later chunk it reaches)
+// and writes the cell's grad_value row once, in the value dtype.
+template <typename value_t, int V>
+__global__ void combine_kernel(Dims n, int lanes, const at::opmath_type<value_t>* __restrict__ partial,
+                               const int64_t* __restrict__ starts, Slots slots,
+                               value_t* __restrict__ grad_value) {
+  using acc_t = at::opmath_type<value_t>;
+  const int64_t cells = n.B * n.H * n.W, vectors = n.C / V;
+  const int64_t thread = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
+  const int64_t stride = int64_t(gridDim.x) * blockDim.x / lanes;
+  const int sub = threadIdx.x % lanes;
+  for (int64_t cell = thread / lanes; cell < cells; cell += stride) {
+    const int64_t x = cell % n.W, y = (cell / n.W) % n.H, b = cell / (n.W * n.H);
+    for (int64_t cv = sub; cv < vectors; cv += lanes) {
+      acc_t sum[V];
+#pragma unroll
+      for (int e = 0; e < V; ++e) sum[e] = acc_t(0);
+#pragma unroll
+      for (int j = 0; j < 4; ++j) {
+        const int64_t k = n.key(b, y - (j >> 1), x - (j & 1));
+        const int64_t begin = starts[k], end = starts[k + 1];
+        if (begin == end) continue;
+        auto add = [&](int64_t slot) {
+          const Pack<acc_t, V> p = load_pack<acc_t, V>(partial + (slot * 4 + j) * n.C + cv * V);
+#pragma unroll
+          for (int e = 0; e < V; ++e) sum[e] += p.v[e];
+        };
+        add(slots.of(begin));
+#pragma unroll 4
+        for (int64_t c = begin / kChunk + 1; c * kChunk < end; ++c) add(slots.R + c);
+      }
+      Pack<value_t, V> o;
+#pragma unroll
+      for (int e = 0; e < V; ++e) o.v[e] = static_cast<value_t>(sum[e]);
+      store_pack<value_t, V>(grad_value + cell * n.C + cv * V, o);
+    }
+  }
 }
 
 // Input order: one group per sample (b, q, k). grad_value is the accumulator (null: not wanted);
@@ -318,28 +458,13 @@ __global__ void sample_backward_kernel(Dims n, int lanes, const value_t* __restr
   }
 }
 
-// grad_loc and grad_weight (either may be null) of each sample from its four corner dot products.
-template <typename loc_t, typename acc_t>
-__global__ void sample_grad_kernel(Dims n, const loc_t* __restrict__ loc,
-                                   const loc_t* __restrict__ weight,
-                                   const acc_t* __restrict__ dots, loc_t* __restrict__ grad_loc,
-                                   loc_t* __restrict__ grad_weight) {
-  const int64_t samples = n.B * n.Q * n.K, stride = int64_t(gridDim.x) * blockDim.x;
-  for (int64_t s = int64_t(blockIdx.x) * blockDim.x + threadIdx.x; s < samples; s += stride) {
-    const Bilinear<acc_t> bl = bilinear_at<acc_t>(loc[2 * s], loc[2 * s + 1], n.H, n.W);
-    const acc_t d[4] = {dots[4 * s], dots[4 * s + 1], dots[4 * s + 2], dots[4 * s + 3]};
-    const acc_t ws = weight ? static_cast<acc_t>(weight[s]) : acc_t(1);
-    store_sample_grad(bl, d, ws, s, grad_loc, grad_weight);
-  }
-}
-
-// Calls f(std::integral_constant<int, V>) with V channels per vector: 16 bytes when C and every row
-// pointer allow it, else 1.
-template <typename value_t, typename F>
+// Calls f(std::integral_constant<int, V>) with V channels per vector: kBytes bytes when C and every
+// row pointer allow it, else 1.
+template <typename value_t, int kBytes = 16, typename F>
 void with_vector_width(int64_t C, std::initializer_list<const void*> ptrs, F&& f) {
-  constexpr int V = 16 / sizeof(value_t);
+  constexpr int V = kBytes / sizeof(value_t);
   bool ok = C % V == 0;
-  for (const void* p : ptrs) ok = ok && reinterpret_cast<uintptr_t>(p) % 16 == 0;
+  for (const void* p : ptrs) ok = ok && reinterpret_cast<uintptr_t>(p) % kBytes == 0;
   if (ok)
     f(std::integral_constant<int, V>{});
   else
@@ -403,8 +528,10 @@ at::Tensor deformable_gather_cuda(const at::Tensor& value, const at::Tensor& loc
       with_vector_width<value_t>(n.C, {v, o}, [&](auto vec) {
         constexpr int V = decltype(vec)::value;
         const int lanes = lanes_for(n.C / V);
-        forward_kernel<value_t, scalar_t, V>
-            <<<blocks_for(n.B * n.Q * lanes), kThreads, 0, stream>>>(n, lanes, v, l, w, ord, o);
+        const unsigned int blocks = static_cast<unsigned int>(std::min<int64_t>(
+            kMaxBlocks, (n.B * n.Q + kBlockQueries - 1) / kBlockQueries));
+        forward_kernel<value_t, scalar_t, V><<<blocks, kThreads, 0, stream>>>(n, lanes, v, l, w,
+                                                                                ord, o);
         C10_CUDA_KERNEL_LAUNCH_CHECK();
       });
     });
@@ -412,36 +539,80 @@ at::Tensor deformable_gather_cuda(const at::Tensor& value, const at::Tensor& loc
   return out;
 }
 
-// Cell order: sort, key starts, the per-cell reduction, then grad_loc / grad_weight per sample.
+// flags[p] = 1 where sorted position p starts a new run of equal keys (not at p = 0).
+__global__ void run_start_kernel(const int64_t* __restrict__ keys, int64_t count,
+                                 int64_t* __restrict__ flags) {
+  const int64_t stride = int64_t(gridDim.x) * blockDim.x;
+  for (int64_t p = int64_t(blockIdx.x) * blockDim.x + threadIdx.x; p < count; p += stride)
+    flags[p] = p > 0 && keys[p] != keys[p - 1] ? 1 : 0;
+}
+
+// rank[p] = the index of the run of equal keys that sorted position p belongs to.
+at::Tensor run_ranks(const at::Tensor& keys, cudaStream_t stream) {
+  const int64_t count = keys.numel();
+  at::Tensor flags = at::empty_like(keys), rank = at::empty_like(keys);
+  run_start_kernel<<<blocks_for(count), kThreads, 0, stream>>>(
+      keys.const_data_ptr<int64_t>(), count, flags.mutable_data_ptr<int64_t>());
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  const int64_t* in = flags.const_data_ptr<int64_t>();
+  int64_t* out = rank.mutable_data_ptr<int64_t>();
+  size_t bytes = 0;
+  C10_CUDA_CHECK(cub::DeviceScan::InclusiveSum(nullptr, bytes, in, out, count, stream));
+  at::Tensor temp = at::empty({static_cast<int64_t>(bytes)}, keys.options().dtype(at::kByte));
+  C10_CUDA_CHECK(cub::DeviceScan::InclusiveSum(temp.data_ptr(), bytes, in, out, count, stream));
+  return rank;
+}
+
+// Calls f(std::integral_constant<int, L>) with the group size of a cell-ordered row of `vectors`
+// vectors: 16 or 32 lanes (rows of >= kCellOrderBytes have at least 16 vectors).
+template <typename F>
+void with_cell_lanes(int64_t vectors, F&& f) {
+  TORCH_INTERNAL_ASSERT(vectors >= 16, "cell order needs rows of at least 16 vectors");
+  if (vectors >= 32)
+    f(std::integral_constant<int, 32>{});
+  else
+    f(std::integral_constant<int, 16>{});
+}
+
+// Cell order: sort, key starts and run ranks, the chunk pass, then the per-cell sums.
 template <typename value_t, typename loc_t>
 void backward_by_cell(const Dims& n, const value_t* g, const value_t* v, const loc_t* l,
                       const loc_t* w, value_t* gv, loc_t* gl, loc_t* gw,
                       const at::TensorOptions& opts, cudaStream_t stream) {
   using acc_t = at::opmath_type<value_t>;
-  const int64_t samples = n.B * n.Q * n.K;
-  const bool want_dots = gl || gw;
-  at::Tensor dots = at::zeros({want_dots ? samples : 0, 4},
-                              opts.dtype(c10::CppTypeToScalarType<acc_t>::value));
-  acc_t* d = want_dots ? dots.mutable_data_ptr<acc_t>() : nullptr;
+  const int64_t samples = n.B * n.Q * n.K, chunks = (samples + kChunk - 1) / kChunk;
   at::Tensor keys, order;
   std::tie(keys, order) = sort_by_cell(n, l, samples, 1, opts, stream);
-  at::Tensor starts = at::empty({n.num_keys() + 1}, opts.dtype(at::kLong));
-  starts_kernel<<<blocks_for(n.num_keys() + 1), kThreads, 0, stream>>>(
-      keys.const_data_ptr<int64_t>(), samples, n.num_keys(), starts.mutable_data_ptr<int64_t>());
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
-  with_vector_width<value_t>(n.C, {g, v, gv}, [&](auto vec) {
+  at::Tensor rank = run_ranks(keys, stream);
+  // Runs: at most one per key (and one for the samples off the map), at most one per sample.
+  const Slots slots{rank.const_data_ptr<int64_t>(), std::min(n.num_keys() + 1, samples)};
+  at::Tensor partial = at::empty({gv ? slots.R + chunks : 0, 4, n.C},
+                                 opts.dtype(c10::CppTypeToScalarType<acc_t>::value));
+  acc_t* part = gv ? partial.mutable_data_ptr<acc_t>() : nullptr;
+  // Vectors of 16 bytes of accumulator (4 channels, 2 for float64): the kernel keeps eight of them
+  // per lane in registers.
+  constexpr int kBytes = 16 * sizeof(value_t) / sizeof(acc_t);
+  with_vector_width<value_t, kBytes>(n.C, {g, v, gv}, [&](auto vec) {
     constexpr int V = decltype(vec)::value;
+    with_cell_lanes(n.C / V, [&](auto lanes) {
+      constexpr int L = decltype(lanes)::value;
+      const auto blocks = static_cast<unsigned int>(std::min<int64_t>(
+          kMaxBlocks, (chunks * L + kChunkThreads - 1) / kChunkThreads));
+      chunk_backward_kernel<value_t, loc_t, V, L><<<blocks, kChunkThreads, 0, stream>>>(
+          n, samples, g, v, l, w, keys.const_data_ptr<int64_t>(), order.const_data_ptr<int64_t>(),
+          slots, part, gl, gw);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    });
+    if (!gv) return;
+    at::Tensor starts = at::empty({n.num_keys() + 1}, opts.dtype(at::kLong));
+    starts_kernel<<<blocks_for(n.num_keys() + 1), kThreads, 0, stream>>>(
+        keys.const_data_ptr<int64_t>(), samples, n.num_keys(), starts.mutable_data_ptr<int64_t>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
     const int lanes = lanes_for(n.C / V);
-    cell_backward_kernel<value_t, loc_t, V>
-        <<<blocks_for(n.B * n.H * n.W * lanes), kThreads, 0, stream>>>(
-            n, lanes, g, v, l, w, keys.const_data_ptr<int64_t>(), order.const_data_ptr<int64_t>(),
-            starts.const_data_ptr<int64_t>(), gv, d);
+    combine_kernel<value_t, V><<<blocks_for(n.B * n.H * n.W * lanes), kThreads, 0, stream>>>(
+        n, lanes, part, starts.const_data_ptr<int64_t>(), slots, gv);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
-  if (want_dots) {
-    sample_grad_kernel<loc_t, acc_t><<<blocks_for(samples), kThreads, 0, stream>>>(n, l, w, d, gl, gw);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
-  }
 }
 
 // Input order: one pass over the samples, grad_value accumulated by atomics in `acc`.

@@ -109,7 +109,8 @@ def test_mixed_value_and_loc_dtypes(device, gen, dtype, loc_dtype):
 
 
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
-@pytest.mark.parametrize("size", [(2, 5, 7, 8, 11, 3), (1, 16, 20, 130, 40, 1)])
+@pytest.mark.parametrize("size", [(2, 5, 7, 8, 11, 3), (1, 16, 20, 130, 40, 1),
+                                  (2, 16, 20, 128, 600, 2)])
 def test_reduced_precision_value_matches_float64_reference(device, gen, dtype, size):
     value, loc, weight = make_inputs(*size, dtype=dtype, device=device, gen=gen)
     grad_out = random_grad(value, loc, gen)
@@ -244,8 +245,9 @@ def test_opcheck(device, gen, weighted):
 
 @pytest.mark.parametrize("mask", [[True, False, False], [False, True, False], [False, False, True],
                                   [False, True, True], [True, True, False]])
-def test_backward_computes_each_wanted_gradient_alone(device, gen, mask):
-    value, loc, weight = make_inputs(2, 6, 7, 12, 40, 3, device=device, gen=gen)
+@pytest.mark.parametrize("C", [12, 128])  # on CUDA: the input order, the cell order
+def test_backward_computes_each_wanted_gradient_alone(device, gen, mask, C):
+    value, loc, weight = make_inputs(2, 6, 7, C, 400, 3, device=device, gen=gen)
     grad_out = random_grad(value, loc, gen)
     backward = torch.ops.uno.deformable_gather_backward
     full = backward(grad_out, value, loc, weight, [True, True, True])
@@ -256,8 +258,8 @@ def test_backward_computes_each_wanted_gradient_alone(device, gen, mask):
 
 
 # Thousands of samples per cell of a tiny map (float64). On CUDA, C = 16 (128-byte rows) takes the
-# input-order path with atomics, the others the cell-ordered segmented reduction: 33 unaligned
-# rows, 128 one vector per lane, 256 several vectors per lane.
+# input-order path with atomics, the others the cell order (runs spanning many chunks): 33
+# unaligned rows, 128 one vector per lane, 256 several vectors per lane.
 @pytest.mark.parametrize("C", [16, 33, 128, 256])
 def test_crowded_cells_match_reference(device, gen, C):
     value, loc, weight = make_inputs(2, 2, 3, C, 3000, 2, dtype=torch.float64,
