@@ -128,7 +128,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> sample_cpu(
   }
 
   // Pass 3: the compacted tables.
-  const Tables tab = make_tables(sizes, balanced, n_pos, n_neg, delta, seed, origins.options());
+  check_table_sizes(sizes, balanced, n_pos, n_neg);
+  const Tables tab = make_tables(sizes, balanced, n_pos, delta, seed, origins.options());
   at::parallel_for(0, num_chunks, 1, [&](int64_t b0, int64_t b1) {
     for (int64_t b = b0; b < b1; ++b) {
       int64_t next[2] = {count[b], tables > 1 ? count[num_chunks + 1 + b] : 0};
@@ -193,8 +194,7 @@ bool check_args(const at::Tensor& origins, const at::Tensor& points, const at::T
   return mode == "balanced";
 }
 
-Tables make_tables(const int64_t* sizes, bool balanced, int64_t n_pos, int64_t n_neg,
-                   double delta, int64_t seed, const at::TensorOptions& options) {
+void check_table_sizes(const int64_t* sizes, bool balanced, int64_t n_pos, int64_t n_neg) {
   if (balanced) {
     UNO_CHECK_ARG(n_pos == 0 || sizes[0] > 0, kOp, "pos_mask",
                   "selects no eligible ray (finite, of non-zero length) but n_pos = ", n_pos);
@@ -206,14 +206,18 @@ Tables make_tables(const int64_t* sizes, bool balanced, int64_t n_pos, int64_t n
                 "non-zero length) but n_pos + n_neg = ",
                 n_pos + n_neg);
   }
+}
+
+Tables make_tables(const int64_t* capacity, bool balanced, int64_t n_pos, double delta,
+                   int64_t seed, const at::TensorOptions& options) {
   Tables tab{{}, {{nullptr, nullptr}, {nullptr, nullptr}}, Plan{}};
   for (int t = 0; t < num_tables(balanced); ++t) {
     const bool unit = unit_weights(balanced, t);
-    tab.storage.push_back(at::empty({sizes[t]}, options.dtype(at::kLong)));
-    tab.storage.push_back(at::empty({unit ? 0 : sizes[t]}, options.dtype(at::kDouble)));
+    tab.storage.push_back(at::empty({capacity[t]}, options.dtype(at::kLong)));
+    tab.storage.push_back(at::empty({unit ? 0 : capacity[t]}, options.dtype(at::kDouble)));
     tab.out.ray[t] = tab.storage[2 * t].data_ptr<int64_t>();
     tab.out.cum[t] = unit ? nullptr : tab.storage[2 * t + 1].data_ptr<double>();
-    tab.plan.table[t] = Table{tab.out.ray[t], tab.out.cum[t], sizes[t]};
+    tab.plan.table[t] = Table{tab.out.ray[t], tab.out.cum[t], capacity[t]};
   }
   tab.plan.n_pos = n_pos;
   tab.plan.delta = delta;

@@ -29,8 +29,11 @@
 // CUDA, so that more blocks run at once); pass 1 sums each chunk's weights in float64 and counts
 // its weighted rays, pass 2 scans the chunk sums, pass 3
 // writes a compacted table per weight set: the rays of positive weight and the inclusive prefix
-// sums of their weights (a table of unit weights, the balanced positives, needs no sums). The
-// table sizes go to the host between passes 2 and 3 (on CUDA a synchronization). Row j of stream
+// sums of their weights (a table of unit weights, the balanced positives, needs no sums). On the
+// CPU the table sizes size the tables; CUDA sizes them for every ray (up to 4.2M rays; beyond, it
+// waits for the sizes), its kernels read the sizes on the device, and the sizes reach the host
+// (for the empty-set error) while the sampling runs.
+// Row j of stream
 // (0 balanced positives, 1 balanced negatives, 2 unbalanced) draws Philox4x32-10 with counter
 // (j mod 2^32, j / 2^32, stream, 0) and key (seed mod 2^32, seed / 2^32): words 0-1 give u_ray
 // (53 bits), word 2 u_label, word 3 u_along in (0, 1). Its ray is the first table entry whose
@@ -105,24 +108,27 @@ UNO_HD double squared_norm(double dx, double dy, double dz) {
 #endif
 }
 
+// The segments of a ray with origin s, return p and time `time` (pos / neg: its mask entries).
 template <typename scalar_t>
-UNO_HD Segments ray_segments(const RayInputs<scalar_t>& in, int64_t r, double delta) {
+UNO_HD Segments segments_of(const scalar_t* s, const scalar_t* p, scalar_t time, bool pos,
+                            bool neg, double delta) {
   Segments seg{0.0, 0.0, 0.0};
-  const bool pos = in.pos_mask[r], neg = in.neg_mask[r];
-  if (!pos && !neg) return seg;  // never read the geometry of rays no mask selects
-  const scalar_t* s = in.origins + 3 * r;
-  const scalar_t* p = in.points + 3 * r;
   const double length = sqrt(squared_norm(static_cast<double>(p[0]) - s[0],
                                           static_cast<double>(p[1]) - s[1],
                                           static_cast<double>(p[2]) - s[2]));
   // A non-finite coordinate makes the length NaN or inf.
-  if (!(length > 0.0) || !is_finite(length) || !is_finite(static_cast<double>(in.times[r]))) {
-    return seg;
-  }
+  if (!(length > 0.0) || !is_finite(length) || !is_finite(static_cast<double>(time))) return seg;
   seg.length = length;
   seg.neg = neg ? length : 0.0;
   seg.pos = pos ? delta : 0.0;
   return seg;
+}
+
+template <typename scalar_t>
+UNO_HD Segments ray_segments(const RayInputs<scalar_t>& in, int64_t r, double delta) {
+  const bool pos = in.pos_mask[r], neg = in.neg_mask[r];
+  if (!pos && !neg) return Segments{0.0, 0.0, 0.0};  // never read the geometry of rays no mask selects
+  return segments_of(in.origins + 3 * r, in.points + 3 * r, in.times[r], pos, neg, delta);
 }
 
 UNO_HD int num_tables(bool balanced) { return balanced ? 2 : 1; }
@@ -203,15 +209,14 @@ struct Sample {
   bool positive;
 };
 
-// The query on ray r for draw d (r has positive weight in d's table).
+// The query for draw d on a ray with segments seg, origin s and return p (seg has positive weight
+// in d's table).
 template <typename scalar_t>
-UNO_HD Sample place(const RayInputs<scalar_t>& in, const Plan& plan, const Draw& d, int64_t r) {
-  const Segments seg = ray_segments(in, r, plan.delta);
+UNO_HD Sample place_on(const Segments& seg, const scalar_t* s, const scalar_t* p, const Plan& plan,
+                       const Draw& d) {
   Sample out;
   out.positive = plan.balanced ? d.positive_row
                                : d.u_label * (seg.neg + seg.pos) >= seg.neg;
-  const scalar_t* s = in.origins + 3 * r;
-  const scalar_t* p = in.points + 3 * r;
   // Positives step u * delta past p along the ray; negatives sit at s + u (p - s), u in (0, 1).
   const double past = d.u_along * plan.delta / seg.length;
   for (int c = 0; c < 3; ++c) {
@@ -219,6 +224,12 @@ UNO_HD Sample place(const RayInputs<scalar_t>& in, const Plan& plan, const Draw&
     out.xyz[c] = out.positive ? p[c] + past * dc : s[c] + d.u_along * dc;
   }
   return out;
+}
+
+// The query on ray r for draw d (r has positive weight in d's table).
+template <typename scalar_t>
+UNO_HD Sample place(const RayInputs<scalar_t>& in, const Plan& plan, const Draw& d, int64_t r) {
+  return place_on(ray_segments(in, r, plan.delta), in.origins + 3 * r, in.points + 3 * r, plan, d);
 }
 
 // --- Host code shared by the CPU and CUDA kernels (sample_ray_queries.cpp) ---
@@ -248,11 +259,14 @@ struct Tables {
   Plan plan;
 };
 
-// Raises, naming the mask, when a table that rows must be drawn from is empty; otherwise
-// allocates the tables of the given sizes (num_tables(balanced) entries) on the device of
-// `options` and fills the plan with them and the op's scalars.
-Tables make_tables(const int64_t* sizes, bool balanced, int64_t n_pos, int64_t n_neg,
-                   double delta, int64_t seed, const at::TensorOptions& options);
+// Raises, naming the mask, when a table that rows must be drawn from is empty (sizes: one entry
+// per table).
+void check_table_sizes(const int64_t* sizes, bool balanced, int64_t n_pos, int64_t n_neg);
+
+// Allocates tables of the given capacities (num_tables(balanced) entries) on the device of
+// `options` and fills the plan with them (table sizes = capacities) and the op's scalars.
+Tables make_tables(const int64_t* capacity, bool balanced, int64_t n_pos, double delta,
+                   int64_t seed, const at::TensorOptions& options);
 
 // Uninitialized (queries [n, 4] in origins' dtype, labels [n] bool, ray_index [n] int64).
 std::tuple<at::Tensor, at::Tensor, at::Tensor> empty_outputs(const at::Tensor& origins,

@@ -1,14 +1,26 @@
 // sample_ray_queries on CUDA: the same three table passes and per-row math as the CPU kernel
 // (sample_ray_queries.h), one block per chunk of rays and one thread per output row. See the
-// header for the contract.
+// header for the contract. Differences that make it fast, none of which changes a result:
+//  - no synchronization before the sampling (up to kUnsizedRays rays): the tables are sized for
+//    every ray and the kernels read the table sizes on the device; the sizes reach the host (for
+//    the empty-set error) by an asynchronous copy that is waited for only after the sampling has
+//    been queued. Larger inputs wait for the sizes and get tables of just those sizes;
+//  - pass 3 also writes each table entry's ray as one 32-byte record (origin, time, return, mask
+//    bits; 64 bytes for float64), so a row reads one aligned record instead of five arrays;
+//  - a guide table over the prefix sums: guide[g] = the slot the search gives for u = g / G (G a
+//    power of two), so a row with u in [g / G, (g + 1) / G) searches only between guide[g] and
+//    guide[g + 1], which is exact because u * total rounds monotonically in u.
 #include "sample_ray_queries.h"
 
 #include <ATen/cuda/CUDAContext.h>
+#include <ATen/cuda/CUDAEvent.h>
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <torch/library.h>
 
 #include <cub/block/block_scan.cuh>
+
+#include <vector>
 
 namespace uno {
 namespace sampler {
@@ -19,6 +31,40 @@ constexpr int kOffsetThreads = 512;  // the one block that scans the chunk total
 constexpr int kSampleThreads = 256;
 constexpr int64_t kCudaChunk = 2 * kScanThreads;  // 977 blocks for 500k rays (2048: 245)
 static_assert(kCudaChunk % kScanThreads == 0, "a chunk is a whole number of block steps");
+constexpr int kGuideThreads = 256;
+constexpr int64_t kUnsizedRays = int64_t(1) << 22;  // 4.2M rays: tables of <= 400 MB unsized
+
+// One table entry's ray, as the sampling reads it.
+template <typename T>
+struct alignas(8 * sizeof(T)) RayRecord {
+  T origin[3];
+  T time;
+  T point[3];
+  T masks;  // 1 = pos_mask, 2 = neg_mask, summed
+};
+
+template <typename T>
+struct Records {
+  RayRecord<T>* table[2];
+};
+
+template <typename T>
+__device__ __forceinline__ RayRecord<T> record_of(const RayInputs<T>& in, int64_t r) {
+  RayRecord<T> rec;
+  for (int c = 0; c < 3; ++c) {
+    rec.origin[c] = in.origins[3 * r + c];
+    rec.point[c] = in.points[3 * r + c];
+  }
+  rec.time = in.times[r];
+  rec.masks = T((in.pos_mask[r] ? 1 : 0) + (in.neg_mask[r] ? 2 : 0));
+  return rec;
+}
+
+template <typename T>
+__device__ __forceinline__ Segments record_segments(const RayRecord<T>& rec, double delta) {
+  const int m = static_cast<int>(rec.masks);
+  return segments_of(rec.origin, rec.point, rec.time, m & 1, m & 2, delta);
+}
 
 // Pass 1 (kWrite = false) stores each chunk's weighted-ray count and weight sum per table in
 // count / weight [tables, num_chunks + 1]. Pass 3 (kWrite = true) reads the chunk offsets pass 2
@@ -29,7 +75,7 @@ static_assert(kCudaChunk % kScanThreads == 0, "a chunk is a whole number of bloc
 template <typename scalar_t, bool kWrite>
 __global__ void __launch_bounds__(kScanThreads)
     chunk_kernel(RayInputs<scalar_t> in, bool balanced, double delta, int64_t num_chunks,
-                 int64_t* count, double* weight, TableOut out) {
+                 int64_t* count, double* weight, TableOut out, Records<scalar_t> records) {
   using CountScan = cub::BlockScan<int64_t, kScanThreads>;
   using WeightScan = cub::BlockScan<double, kScanThreads>;
   __shared__ typename CountScan::TempStorage count_temp;
@@ -58,6 +104,7 @@ __global__ void __launch_bounds__(kScanThreads)
         const int64_t at = t * (num_chunks + 1) + b;
         const int64_t k = count[at] + run_count[t] + c_before;
         out.ray[t][k] = r;
+        records.table[t][k] = record_of(in, r);
         if (out.cum[t] != nullptr) {
           const double upto = weight[at] + (run_weight[t] + w_upto);
           out.cum[t][k] = upto < weight[at + 1] ? upto : weight[at + 1];
@@ -78,8 +125,8 @@ __global__ void __launch_bounds__(kScanThreads)
   }
 }
 
-// Pass 2: exclusive scans of the chunk totals in place, by one block; entry num_chunks (zero on
-// entry) receives the table's size and total weight.
+// Pass 2: exclusive scans of the chunk totals in place, by one block; entry num_chunks (not read)
+// receives the table's size and total weight.
 __global__ void __launch_bounds__(kOffsetThreads)
     offsets_kernel(int64_t* count, double* weight, int64_t num_chunks, int tables) {
   using CountScan = cub::BlockScan<int64_t, kOffsetThreads>;
@@ -93,8 +140,8 @@ __global__ void __launch_bounds__(kOffsetThreads)
     double run_weight = 0.0;
     for (int64_t first = 0; first <= num_chunks; first += kOffsetThreads) {
       const int64_t b = first + threadIdx.x;
-      const int64_t c_own = b <= num_chunks ? c[b] : 0;
-      const double w_own = b <= num_chunks ? w[b] : 0.0;
+      const int64_t c_own = b < num_chunks ? c[b] : 0;
+      const double w_own = b < num_chunks ? w[b] : 0.0;
       int64_t c_before, c_step;
       double w_before, w_step;
       CountScan(count_temp).ExclusiveSum(c_own, c_before, c_step);
@@ -121,19 +168,45 @@ __device__ __forceinline__ void store_query(double* q, const double* xyz, double
   reinterpret_cast<double2*>(q)[1] = make_double2(xyz[2], t);
 }
 
+// guide[g] = upper_bound(cum, size, (g / bins) * total) for g in [0, bins], bins a power of two.
+__global__ void __launch_bounds__(kGuideThreads)
+    guide_kernel(const double* cum, const int64_t* size, int64_t bins, int64_t* guide) {
+  const int64_t g = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x;
+  if (g > bins) return;
+  const int64_t n = *size;
+  guide[g] = n == 0 ? 0 : upper_bound(cum, n, (static_cast<double>(g) / bins) * cum[n - 1]);
+}
+
+// The slot table_slot(t, u) gives, searching only the guide's interval of u.
+__device__ __forceinline__ int64_t guided_slot(const Table& t, const int64_t* guide, int64_t bins,
+                                               double u) {
+  if (t.cum == nullptr) return table_slot(t, u);
+  const int64_t g = static_cast<int64_t>(u * bins);  // exact: bins is a power of two
+  const int64_t lo = guide[g], hi = guide[g + 1];
+  const int64_t k = hi > lo ? lo + upper_bound(t.cum + lo, hi - lo, table_target(t, u)) : lo;
+  return clamp_slot(t, k);
+}
+
+// One thread per output row. sizes[k * stride] is table k's size (zero: the op raises afterwards
+// and the rows of that table are left unwritten).
 template <typename scalar_t>
 __global__ void __launch_bounds__(kSampleThreads)
-    sample_kernel(RayInputs<scalar_t> in, Plan plan, int64_t n, scalar_t* queries, bool* labels,
+    sample_kernel(Plan plan, Records<scalar_t> records, const int64_t* sizes, int64_t stride,
+                  const int64_t* guide, int64_t bins, int64_t n, scalar_t* queries, bool* labels,
                   int64_t* ray_index) {
   const int64_t i = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x;
   if (i >= n) return;
+  const int k = row_table(plan, i);
+  Table t = plan.table[k];
+  t.size = sizes[k * stride];
+  if (t.size == 0) return;
   const Draw d = draw(plan, i);
-  const Table t = row_table(plan, i) == 0 ? plan.table[0] : plan.table[1];
-  const int64_t r = t.ray[table_slot(t, d.u_ray)];
-  const Sample s = place(in, plan, d, r);
-  store_query(queries + 4 * i, s.xyz, in.times[r]);
+  const int64_t slot = guided_slot(t, guide, bins, d.u_ray);
+  const RayRecord<scalar_t> rec = records.table[k][slot];
+  const Sample s = place_on(record_segments(rec, plan.delta), rec.origin, rec.point, plan, d);
+  store_query(queries + 4 * i, s.xyz, rec.time);
   labels[i] = s.positive;
-  ray_index[i] = r;
+  ray_index[i] = t.ray[slot];
 }
 
 template <typename scalar_t>
@@ -143,42 +216,75 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> sample_cuda(
     double delta, int64_t seed, bool balanced) {
   const auto in = ray_inputs<scalar_t>(origins, points, times, pos_mask, neg_mask);
   const int tables = num_tables(balanced);
-  const int64_t num_chunks = chunks(in.num_rays, kCudaChunk);
+  const int64_t num_chunks = chunks(in.num_rays, kCudaChunk), stride = num_chunks + 1;
   const cudaStream_t stream = at::cuda::getCurrentCUDAStream();
   const auto long_opts = origins.options().dtype(at::kLong);
-  const auto double_opts = origins.options().dtype(at::kDouble);
-  at::Tensor count = at::zeros({tables, num_chunks + 1}, long_opts);
-  at::Tensor weight = at::zeros({tables, num_chunks + 1}, double_opts);
+  at::Tensor count = at::empty({tables, stride}, long_opts);
+  at::Tensor weight = at::empty({tables, stride}, origins.options().dtype(at::kDouble));
+  int64_t* c = count.data_ptr<int64_t>();
+  double* w = weight.data_ptr<double>();
   if (num_chunks > 0) {
     chunk_kernel<scalar_t, false><<<num_chunks, kScanThreads, 0, stream>>>(
-        in, balanced, delta, num_chunks, count.data_ptr<int64_t>(), weight.data_ptr<double>(),
-        TableOut{{nullptr, nullptr}, {nullptr, nullptr}});
+        in, balanced, delta, num_chunks, c, w, TableOut{{nullptr, nullptr}, {nullptr, nullptr}},
+        Records<scalar_t>{{nullptr, nullptr}});
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   }
-  offsets_kernel<<<1, kOffsetThreads, 0, stream>>>(count.data_ptr<int64_t>(),
-                                                   weight.data_ptr<double>(), num_chunks, tables);
+  offsets_kernel<<<1, kOffsetThreads, 0, stream>>>(c, w, num_chunks, tables);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
+  // The table sizes start for the host now; they are waited for after the sampling is queued.
+  at::Tensor sizes = at::empty({tables}, long_opts.device(at::kCPU).pinned_memory(true));
+  for (int t = 0; t < tables; ++t) {
+    C10_CUDA_CHECK(cudaMemcpyAsync(sizes.data_ptr<int64_t>() + t, c + t * stride + num_chunks,
+                                   sizeof(int64_t), cudaMemcpyDeviceToHost, stream));
+  }
+  at::cuda::CUDAEvent sizes_ready;
+  sizes_ready.record(at::cuda::getCurrentCUDAStream());
 
-  // The table sizes come to the host (a synchronization): they size the tables and decide
-  // whether a mask selected no ray.
-  const at::Tensor sizes = count.select(1, num_chunks).cpu().contiguous();
-  const Tables tab = make_tables(sizes.data_ptr<int64_t>(), balanced, n_pos, n_neg, delta, seed,
-                                 origins.options());
+  // Tables (and records) with room for every ray, or, for more than kUnsizedRays rays (whose
+  // tables would take too much memory), of their sizes after a synchronization.
+  const bool sized = in.num_rays > kUnsizedRays;
+  if (sized) {
+    sizes_ready.synchronize();
+    check_table_sizes(sizes.data_ptr<int64_t>(), balanced, n_pos, n_neg);
+  }
+  int64_t capacity[2] = {in.num_rays, in.num_rays};
+  for (int t = 0; sized && t < tables; ++t) capacity[t] = sizes.data_ptr<int64_t>()[t];
+  const Tables tab = make_tables(capacity, balanced, n_pos, delta, seed, origins.options());
+  std::vector<at::Tensor> record_storage;
+  Records<scalar_t> records{{nullptr, nullptr}};
+  for (int t = 0; t < tables; ++t) {
+    record_storage.push_back(at::empty({capacity[t], int64_t(sizeof(RayRecord<scalar_t>))},
+                                       origins.options().dtype(at::kByte)));
+    records.table[t] = reinterpret_cast<RayRecord<scalar_t>*>(record_storage[t].data_ptr());
+  }
   if (num_chunks > 0) {
     chunk_kernel<scalar_t, true><<<num_chunks, kScanThreads, 0, stream>>>(
-        in, balanced, delta, num_chunks, count.data_ptr<int64_t>(), weight.data_ptr<double>(),
-        tab.out);
+        in, balanced, delta, num_chunks, c, w, tab.out, records);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   }
+  // The guide of the table with prefix sums (balanced negatives, or the one unbalanced table).
+  const int weighted = balanced ? 1 : 0;
+  int64_t bins = 1;
+  while (bins < capacity[weighted]) bins *= 2;
+  at::Tensor guide = at::empty({bins + 1}, long_opts);
+  guide_kernel<<<(bins + kGuideThreads) / kGuideThreads, kGuideThreads, 0, stream>>>(
+      tab.out.cum[weighted], c + weighted * stride + num_chunks, bins,
+      guide.data_ptr<int64_t>());
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
 
   const int64_t n = n_pos + n_neg;
   auto outputs = empty_outputs(origins, n);
   if (n > 0) {
     const int64_t blocks = (n + kSampleThreads - 1) / kSampleThreads;
     sample_kernel<scalar_t><<<blocks, kSampleThreads, 0, stream>>>(
-        in, tab.plan, n, std::get<0>(outputs).data_ptr<scalar_t>(),
-        std::get<1>(outputs).data_ptr<bool>(), std::get<2>(outputs).data_ptr<int64_t>());
+        tab.plan, records, c + num_chunks, stride, guide.data_ptr<int64_t>(), bins, n,
+        std::get<0>(outputs).data_ptr<scalar_t>(), std::get<1>(outputs).data_ptr<bool>(),
+        std::get<2>(outputs).data_ptr<int64_t>());
     C10_CUDA_KERNEL_LAUNCH_CHECK();
+  }
+  if (!sized) {
+    sizes_ready.synchronize();
+    check_table_sizes(sizes.data_ptr<int64_t>(), balanced, n_pos, n_neg);
   }
   return outputs;
 }
