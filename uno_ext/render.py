@@ -58,7 +58,10 @@ def render_depth(occ: torch.Tensor, step: float, mode: str, tau: float = 0.5) ->
             ``"expected"``: ``[R]`` expected depth (m) ``sum_i d_i T_i o_i`` with transmittance
             ``T_i = prod_{j<i} (1 - o_j)``; differentiable in ``occ``.
             ``"free_space"``: ``[R, S]`` ``1 - cummax(occ)`` along each ray; differentiable in
-            ``occ`` (ties in the running maximum go to the later sample, as in ``torch.cummax``).
+            ``occ`` (ties in the running maximum go to the later sample, as in ``torch.cummax``);
+            computed by ``torch.ops.uno.render_free_space``, which also keeps the record bits (the
+            samples that take over the maximum) so that the backward reads only them and the
+            gradient.
         tau: the threshold of ``"threshold"``, finite.
     """
     _check_args(occ, step, mode, tau)
