@@ -34,10 +34,6 @@ TORCH_LIBRARY(uno, m) {
   // mode "threshold" -> [R] (no gradient), "expected" -> [R], "free_space" -> [R, S].
   m.def("render_depth(Tensor occ, float step, str mode, float tau=0.5) -> Tensor");
   m.def("render_depth_backward(Tensor grad, Tensor occ, float step, str mode) -> Tensor");
-  // free_space with its records (the samples that take over the running maximum, as bits), so
-  // that the backward reads grad and the bits instead of occ.
-  m.def("render_free_space(Tensor occ) -> (Tensor free, Tensor records)");
-  m.def("render_free_space_backward(Tensor grad, Tensor records) -> Tensor");
 
   // grid_raycast: Amanatides-Woo traversal of a 3D grid [nz, ny, nx]; lower and voxel_size in
   // (x, y, z) order. first_hit -> depth [R] of the first occupied cell along origin -> end

@@ -20,8 +20,6 @@ namespace {
 
 constexpr const char* kOp = "render_depth";
 constexpr const char* kBackwardOp = "render_depth_backward";
-constexpr const char* kFreeSpaceOp = "render_free_space";
-constexpr const char* kFreeSpaceBackwardOp = "render_free_space_backward";
 
 RenderMode parse_mode(c10::string_view mode, const char* op) {
   if (mode == "threshold") return RenderMode::kThreshold;
@@ -32,14 +30,12 @@ RenderMode parse_mode(c10::string_view mode, const char* op) {
   return RenderMode::kThreshold;  // unreachable
 }
 
-// An [R, S] float32 / float64 contiguous tensor with S >= 1 (occ, or the free-space grad).
-void check_occ(const at::Tensor& occ, const char* op, c10::DeviceType device,
-               const char* name = "occ") {
-  check_device(occ, op, name, device);
-  check_dim(occ, op, name, 2);
-  check_dtype(occ, op, name, {at::kFloat, at::kDouble});
-  check_contiguous(occ, op, name);
-  UNO_CHECK_ARG(occ.size(1) > 0, op, name, "must have at least one sample per ray, got shape ",
+void check_occ(const at::Tensor& occ, const char* op, c10::DeviceType device) {
+  check_device(occ, op, "occ", device);
+  check_dim(occ, op, "occ", 2);
+  check_dtype(occ, op, "occ", {at::kFloat, at::kDouble});
+  check_contiguous(occ, op, "occ");
+  UNO_CHECK_ARG(occ.size(1) > 0, op, "occ", "must have at least one sample per ray, got shape ",
                 occ.sizes());
 }
 
@@ -194,88 +190,7 @@ void free_space_backward(const T* grad, const T* occ, T* grad_occ, int64_t rays,
   });
 }
 
-// free_space with its records; each ray's words are written whole.
-template <typename T>
-void free_space_records_forward(const T* occ, T* out, uint32_t* records, int64_t rays,
-                                int64_t samples, int64_t words) {
-  at::parallel_for(0, rays, 1, [&](int64_t r0, int64_t r1) {
-    for (int64_t r = r0; r < r1; ++r) {
-      uint32_t* ray_records = records + r * words;
-      std::fill_n(ray_records, words, 0u);
-      T running = -std::numeric_limits<T>::infinity();
-      for (int64_t i = 0; i < samples; ++i) {
-        const T o = occ[r * samples + i];
-        if (cummax_takes(o, running)) {
-          const RecordBit rb = record_bit(i, sizeof(T));
-          ray_records[rb.word] |= 1u << rb.bit;
-        }
-        running = cummax_combine(running, o);
-        out[r * samples + i] = T(1) - running;
-      }
-    }
-  });
-}
-
-template <typename T>
-void free_space_records_backward(const T* grad, const uint32_t* records, T* grad_occ,
-                                 int64_t rays, int64_t samples, int64_t words) {
-  at::parallel_for(0, rays, 1, [&](int64_t r0, int64_t r1) {
-    for (int64_t r = r0; r < r1; ++r) {
-      T carried = 0;
-      for (int64_t i = samples - 1; i >= 0; --i) {
-        const RecordBit rb = record_bit(i, sizeof(T));
-        const bool record = (records[r * words + rb.word] >> rb.bit) & 1u;
-        const T g = grad[r * samples + i];
-        grad_occ[r * samples + i] = free_space_grad(record, g, carried);
-        carried = free_space_map(record, g)(carried);
-      }
-    }
-  });
-}
-
 }  // namespace
-
-void check_free_space_args(const at::Tensor& occ, c10::DeviceType device) {
-  check_occ(occ, kFreeSpaceOp, device);
-}
-
-void check_free_space_backward_args(const at::Tensor& grad, const at::Tensor& records,
-                                    c10::DeviceType device) {
-  check_occ(grad, kFreeSpaceBackwardOp, device, "grad");
-  check_same_device(records, grad, kFreeSpaceBackwardOp, "records", "grad");
-  check_dtype(records, kFreeSpaceBackwardOp, "records", {at::kInt});
-  check_dim(records, kFreeSpaceBackwardOp, "records", 2);
-  check_size(records, kFreeSpaceBackwardOp, "records", 0, grad.size(0));
-  check_size(records, kFreeSpaceBackwardOp, "records", 1,
-             record_words(grad.size(1), grad.element_size()));
-  check_contiguous(records, kFreeSpaceBackwardOp, "records");
-}
-
-std::tuple<at::Tensor, at::Tensor> render_free_space_cpu(const at::Tensor& occ) {
-  check_free_space_args(occ, c10::DeviceType::CPU);
-  const int64_t rays = occ.size(0), samples = occ.size(1);
-  const int64_t words = record_words(samples, occ.element_size());
-  at::Tensor out = at::empty_like(occ);
-  at::Tensor records = at::empty({rays, words}, occ.options().dtype(at::kInt));
-  AT_DISPATCH_FLOATING_TYPES(occ.scalar_type(), kFreeSpaceOp, [&] {
-    free_space_records_forward(occ.const_data_ptr<scalar_t>(), out.mutable_data_ptr<scalar_t>(),
-                               reinterpret_cast<uint32_t*>(records.mutable_data_ptr<int32_t>()),
-                               rays, samples, words);
-  });
-  return {out, records};
-}
-
-at::Tensor render_free_space_backward_cpu(const at::Tensor& grad, const at::Tensor& records) {
-  check_free_space_backward_args(grad, records, c10::DeviceType::CPU);
-  at::Tensor grad_occ = at::empty_like(grad);
-  AT_DISPATCH_FLOATING_TYPES(grad.scalar_type(), kFreeSpaceBackwardOp, [&] {
-    free_space_records_backward(
-        grad.const_data_ptr<scalar_t>(),
-        reinterpret_cast<const uint32_t*>(records.const_data_ptr<int32_t>()),
-        grad_occ.mutable_data_ptr<scalar_t>(), grad.size(0), grad.size(1), records.size(1));
-  });
-  return grad_occ;
-}
 
 RenderMode check_render_depth_args(const at::Tensor& occ, double step, c10::string_view mode,
                                    double tau, c10::DeviceType device) {
@@ -352,8 +267,6 @@ at::Tensor render_depth_backward_cpu(const at::Tensor& grad, const at::Tensor& o
 TORCH_LIBRARY_IMPL(uno, CPU, m) {
   m.impl("render_depth", &render_depth_cpu);
   m.impl("render_depth_backward", &render_depth_backward_cpu);
-  m.impl("render_free_space", &render_free_space_cpu);
-  m.impl("render_free_space_backward", &render_free_space_backward_cpu);
 }
 
 }  // namespace uno

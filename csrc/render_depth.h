@@ -17,12 +17,6 @@
 //   free_space: each output's gradient goes (negated) to the index holding its running maximum,
 //               with torch.cummax's tie rule (a later equal value takes over; NaN takes over).
 //
-// render_free_space(occ) -> (free [R, S] = render_depth(occ, ., "free_space"), records [R, words])
-// render_free_space_backward(grad [R, S], records) -> grad_occ [R, S], the free_space gradient
-//   records int32 [R, record_words(S, element size)]: bit l of word k V + v of a ray is set when
-//   sample i = k 32 V + l V + v takes over the running maximum (V = 16 / element size: the CUDA
-//   warp's ballot layout, also used on the CPU). The backward reads grad and the bits, not occ.
-//
 // Both backward modes are written as a reverse scan of affine maps x -> a + b x: the value carried
 // right-to-left into sample i is f_i(value carried into sample i + 1). The CPU loops apply the maps
 // one by one; the CUDA kernels compose them across a warp.
@@ -31,7 +25,6 @@
 #include <ATen/ATen.h>
 
 #include <cstdint>
-#include <tuple>
 
 #include "common.h"
 
@@ -47,34 +40,10 @@ RenderMode check_render_depth_backward_args(const at::Tensor& grad, const at::Te
                                             double step, c10::string_view mode,
                                             c10::DeviceType device);
 
-// Checks of render_free_space (errors name 'occ') and its backward ('grad', 'records').
-void check_free_space_args(const at::Tensor& occ, c10::DeviceType device);
-void check_free_space_backward_args(const at::Tensor& grad, const at::Tensor& records,
-                                    c10::DeviceType device);
-
-// Samples per 16-byte vector, and int32 words of records per ray of `samples` samples.
-UNO_HD int64_t record_vector(int64_t element_size) { return 16 / element_size; }
-UNO_HD int64_t record_words(int64_t samples, int64_t element_size) {
-  const int64_t v = record_vector(element_size), chunk = 32 * v;
-  return (samples + chunk - 1) / chunk * v;
-}
-
-// The word and bit of sample i in a ray's records.
-struct RecordBit {
-  int64_t word;
-  int bit;
-};
-UNO_HD RecordBit record_bit(int64_t i, int64_t element_size) {
-  const int64_t v = record_vector(element_size), chunk = 32 * v;
-  return {i / chunk * v + i % v, static_cast<int>(i % chunk / v)};
-}
-
 // CPU kernels, also called by bench/cpp through the dispatcher.
 at::Tensor render_depth_cpu(const at::Tensor& occ, double step, c10::string_view mode, double tau);
 at::Tensor render_depth_backward_cpu(const at::Tensor& grad, const at::Tensor& occ, double step,
                                      c10::string_view mode);
-std::tuple<at::Tensor, at::Tensor> render_free_space_cpu(const at::Tensor& occ);
-at::Tensor render_free_space_backward_cpu(const at::Tensor& grad, const at::Tensor& records);
 
 // ---- per-sample math shared by the CPU loops and the CUDA kernels ----
 

@@ -7,8 +7,7 @@
 // the affine carry from the right): a first pass walks the chunks left to right and stores what the
 // second, right-to-left pass needs in a small scratch buffer: for "expected" the transmittance at
 // every chunk's start ([R, chunks]; pass 2 re-reads occ, partly from L2), for "free_space" one bit
-// per sample marking the records ([R, chunks, V] words; pass 2 reads grad only). render_free_space
-// writes those bits in its forward pass, so that its backward is pass 2 alone.
+// per sample marking the records ([R, chunks, V] words; pass 2 reads grad only).
 #include "render_depth.h"
 
 #include <ATen/Dispatch.h>
@@ -212,46 +211,28 @@ __global__ void __launch_bounds__(kWarp* kWarpsPerBlock)
   if (lane == 0) out[ray] = depth;
 }
 
-// One ray's running maximum, left to right: out_row (null: not wanted) gets 1 - cummax(occ) and
-// ray_records (null: not wanted) the record bits, one ballot word per lane sample slot v: bit l of
-// word v of chunk k is sample k*32V + l*V + v. Lane v < V writes word v of each chunk.
 template <typename T, bool kAligned>
-__device__ __forceinline__ void free_space_scan(const T* row, T* out_row, uint32_t* ray_records,
-                                                int64_t samples, int64_t chunks, int lane) {
+__global__ void __launch_bounds__(kWarp* kWarpsPerBlock)
+    free_space_kernel(const T* __restrict__ occ, T* __restrict__ out, int64_t rays,
+                      int64_t samples) {
+  const auto [ray, lane] = ray_and_lane();
+  if (ray >= rays) return;
   const CummaxScan<T> scan;
+  const T* row = occ + ray * samples;
+  T* out_row = out + ray * samples;
   T carry = scan.identity();
-  for (int64_t k = 0; k < chunks; ++k) {
-    const int64_t first = k * kChunk<T> + int64_t(lane) * kVec<T>;
+  for (int64_t chunk = 0; chunk < samples; chunk += kChunk<T>) {
+    const int64_t first = chunk + int64_t(lane) * kVec<T>;
     const Pack<T> o = load_pack<T, kAligned>(row, first, samples, scan.fill());
     T running = chunk_prefix(scan.lane_total(o), carry, lane, scan);
     Pack<T> free;
-    uint32_t word = 0;
 #pragma unroll
     for (int v = 0; v < kVec<T>; ++v) {
-      if (ray_records) {  // the same for the whole warp
-        const uint32_t bits =
-            __ballot_sync(kFullMask, first + v < samples && cummax_takes(o.v[v], running));
-        if (lane == v) word = bits;
-      }
       running = cummax_combine(running, o.v[v]);
       free.v[v] = T(1) - running;
     }
-    if (ray_records && lane < kVec<T>) ray_records[k * kVec<T> + lane] = word;
-    if (out_row) store_pack<T, kAligned>(out_row, first, samples, free);
+    store_pack<T, kAligned>(out_row, first, samples, free);
   }
-}
-
-// free_space, and its records when `records` is not null ([R, chunks * V] words).
-template <typename T, bool kAligned>
-__global__ void __launch_bounds__(kWarp* kWarpsPerBlock)
-    free_space_kernel(const T* __restrict__ occ, T* __restrict__ out,
-                      uint32_t* __restrict__ records, int64_t rays, int64_t samples) {
-  const auto [ray, lane] = ray_and_lane();
-  if (ray >= rays) return;
-  const int64_t chunks = (samples + kChunk<T> - 1) / kChunk<T>;
-  free_space_scan<T, kAligned>(occ + ray * samples, out + ray * samples,
-                               records ? records + ray * chunks * kVec<T> : nullptr, samples,
-                               chunks, lane);
 }
 
 // ---- backward kernels ----
@@ -315,12 +296,39 @@ __global__ void __launch_bounds__(kWarp* kWarpsPerBlock)
   }
 }
 
-// The free_space gradient of one ray from grad and its record bits (right-to-left over chunks).
+// Pass 1 finds the records (samples that take over the running maximum) and stores them as bits,
+// one ballot word per lane sample slot v: bit l of word v of chunk k is sample k*32V + l*V + v.
+// Pass 2 then reads only the bits and grad, so occ crosses memory once.
 template <typename T, bool kAligned>
-__device__ __forceinline__ void free_space_grad_from_records(const T* grad_row,
-                                                             const uint32_t* ray_records,
-                                                             T* out_row, int64_t samples,
-                                                             int64_t chunks, int lane) {
+__global__ void __launch_bounds__(kWarp* kWarpsPerBlock)
+    free_space_backward_kernel(const T* __restrict__ grad, const T* __restrict__ occ,
+                               T* __restrict__ grad_occ, uint32_t* __restrict__ records,
+                               int64_t rays, int64_t samples, int64_t chunks) {
+  const auto [ray, lane] = ray_and_lane();
+  if (ray >= rays) return;
+  const CummaxScan<T> scan;
+  const T* row = occ + ray * samples;
+  const T* grad_row = grad + ray * samples;
+  T* out_row = grad_occ + ray * samples;
+  // Lane v < V writes word v of each chunk and is the one that reads it back in pass 2.
+  uint32_t* ray_records = records + ray * chunks * kVec<T>;
+
+  T carry = scan.identity();
+  for (int64_t k = 0; k < chunks; ++k) {
+    const int64_t first = k * kChunk<T> + int64_t(lane) * kVec<T>;
+    const Pack<T> o = load_pack<T, kAligned>(row, first, samples, scan.fill());
+    T running = chunk_prefix(scan.lane_total(o), carry, lane, scan);
+    uint32_t word = 0;
+#pragma unroll
+    for (int v = 0; v < kVec<T>; ++v) {
+      const uint32_t bits =
+          __ballot_sync(kFullMask, first + v < samples && cummax_takes(o.v[v], running));
+      if (lane == v) word = bits;
+      running = cummax_combine(running, o.v[v]);
+    }
+    if (lane < kVec<T>) ray_records[k * kVec<T> + lane] = word;
+  }
+
   T carried = 0;  // gradient passed left from beyond the last sample
   for (int64_t k = chunks - 1; k >= 0; --k) {
     const int64_t first = k * kChunk<T> + int64_t(lane) * kVec<T>;
@@ -342,34 +350,6 @@ __device__ __forceinline__ void free_space_grad_from_records(const T* grad_row,
     }
     store_pack<T, kAligned>(out_row, first, samples, out);
   }
-}
-
-// Pass 1 finds the records (samples that take over the running maximum) and stores them as bits;
-// pass 2 then reads only the bits and grad, so occ crosses memory once.
-template <typename T, bool kAligned>
-__global__ void __launch_bounds__(kWarp* kWarpsPerBlock)
-    free_space_backward_kernel(const T* __restrict__ grad, const T* __restrict__ occ,
-                               T* __restrict__ grad_occ, uint32_t* __restrict__ records,
-                               int64_t rays, int64_t samples, int64_t chunks) {
-  const auto [ray, lane] = ray_and_lane();
-  if (ray >= rays) return;
-  uint32_t* ray_records = records + ray * chunks * kVec<T>;
-  free_space_scan<T, kAligned>(occ + ray * samples, nullptr, ray_records, samples, chunks, lane);
-  free_space_grad_from_records<T, kAligned>(grad + ray * samples, ray_records,
-                                            grad_occ + ray * samples, samples, chunks, lane);
-}
-
-// render_free_space_backward: pass 2 alone, from the forward's records.
-template <typename T, bool kAligned>
-__global__ void __launch_bounds__(kWarp* kWarpsPerBlock)
-    free_space_records_backward_kernel(const T* __restrict__ grad,
-                                       const uint32_t* __restrict__ records,
-                                       T* __restrict__ grad_occ, int64_t rays, int64_t samples,
-                                       int64_t chunks) {
-  const auto [ray, lane] = ray_and_lane();
-  if (ray >= rays) return;
-  free_space_grad_from_records<T, kAligned>(grad + ray * samples, records + ray * chunks * kVec<T>,
-                                            grad_occ + ray * samples, samples, chunks, lane);
 }
 
 // ---- host side ----
@@ -427,8 +407,7 @@ at::Tensor render_depth_cuda(const at::Tensor& occ, double step, c10::string_vie
                                                                             step_t);
           break;
         case RenderMode::kFreeSpace:
-          free_space_kernel<scalar_t, kAligned><<<blocks, block, 0, stream>>>(o, y, nullptr, rays,
-                                                                              samples);
+          free_space_kernel<scalar_t, kAligned><<<blocks, block, 0, stream>>>(o, y, rays, samples);
           break;
       }
       C10_CUDA_KERNEL_LAUNCH_CHECK();
@@ -474,58 +453,11 @@ at::Tensor render_depth_backward_cuda(const at::Tensor& grad, const at::Tensor& 
   return grad_occ;
 }
 
-std::tuple<at::Tensor, at::Tensor> render_free_space_cuda(const at::Tensor& occ) {
-  check_free_space_args(occ, c10::DeviceType::CUDA);
-  const c10::cuda::CUDAGuard guard(occ.device());
-  const int64_t rays = occ.size(0), samples = occ.size(1);
-  at::Tensor out = at::empty_like(occ);
-  at::Tensor records =
-      at::empty({rays, record_words(samples, occ.element_size())}, occ.options().dtype(at::kInt));
-  if (rays == 0) return {out, records};
-  const unsigned int blocks = blocks_for(rays, "render_free_space");
-  const cudaStream_t stream = at::cuda::getCurrentCUDAStream();
-  AT_DISPATCH_FLOATING_TYPES(occ.scalar_type(), "render_free_space", [&] {
-    const scalar_t* o = occ.const_data_ptr<scalar_t>();
-    scalar_t* y = out.mutable_data_ptr<scalar_t>();
-    uint32_t* bits = reinterpret_cast<uint32_t*>(records.mutable_data_ptr<int32_t>());
-    with_alignment(vector_aligned<scalar_t>(samples, {o, y}), [&](auto tag) {
-      free_space_kernel<scalar_t, decltype(tag)::value>
-          <<<blocks, kWarp * kWarpsPerBlock, 0, stream>>>(o, y, bits, rays, samples);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-    });
-  });
-  return {out, records};
-}
-
-at::Tensor render_free_space_backward_cuda(const at::Tensor& grad, const at::Tensor& records) {
-  check_free_space_backward_args(grad, records, c10::DeviceType::CUDA);
-  const c10::cuda::CUDAGuard guard(grad.device());
-  const int64_t rays = grad.size(0), samples = grad.size(1);
-  at::Tensor grad_occ = at::empty_like(grad);
-  if (rays == 0) return grad_occ;
-  const unsigned int blocks = blocks_for(rays, "render_free_space_backward");
-  const cudaStream_t stream = at::cuda::getCurrentCUDAStream();
-  AT_DISPATCH_FLOATING_TYPES(grad.scalar_type(), "render_free_space_backward", [&] {
-    const int64_t chunks = (samples + kChunk<scalar_t> - 1) / kChunk<scalar_t>;
-    const scalar_t* g = grad.const_data_ptr<scalar_t>();
-    const uint32_t* bits = reinterpret_cast<const uint32_t*>(records.const_data_ptr<int32_t>());
-    scalar_t* out = grad_occ.mutable_data_ptr<scalar_t>();
-    with_alignment(vector_aligned<scalar_t>(samples, {g, out}), [&](auto tag) {
-      free_space_records_backward_kernel<scalar_t, decltype(tag)::value>
-          <<<blocks, kWarp * kWarpsPerBlock, 0, stream>>>(g, bits, out, rays, samples, chunks);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-    });
-  });
-  return grad_occ;
-}
-
 }  // namespace
 
 TORCH_LIBRARY_IMPL(uno, CUDA, m) {
   m.impl("render_depth", &render_depth_cuda);
   m.impl("render_depth_backward", &render_depth_backward_cuda);
-  m.impl("render_free_space", &render_free_space_cuda);
-  m.impl("render_free_space_backward", &render_free_space_backward_cuda);
 }
 
 }  // namespace uno

@@ -168,39 +168,6 @@ def test_opcheck_backward(device, gen):
                               (grad.to(device), occ, STEP, mode))
 
 
-def expected_records(occ):
-    """render_free_space's record bits from torch.cummax: sample i takes over the running maximum
-    when it is NaN or >= the maximum before it; packed in the documented word / bit layout."""
-    rays, samples = occ.shape
-    before = torch.cat([torch.full_like(occ[:, :1], -torch.inf), occ.cummax(1).values[:, :-1]], 1)
-    takes = occ.isnan() | (occ >= before)
-    v = 16 // occ.element_size()
-    words = torch.zeros(rays, uno_ext.render.record_words(samples, occ.dtype), dtype=torch.int64)
-    i = torch.arange(samples)
-    word, bit = i // (32 * v) * v + i % v, i % (32 * v) // v
-    words.index_add_(1, word, takes.cpu().long() << bit)
-    return torch.where(words >= 2**31, words - 2**32, words).to(torch.int32)
-
-
-@pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("size", [(3, 2), (7, 17), (129, 1000), (5, 5000)])
-def test_free_space_records(device, dtype, size, gen):
-    occ = render_inputs(*size, dtype, device, gen)
-    occ[0, size[1] // 2] = torch.nan  # NaN takes over, as in torch.cummax
-    free, records = torch.ops.uno.render_free_space(occ)
-    torch.testing.assert_close(free, torch.ops.uno.render_depth(occ, STEP, "free_space", 0.5),
-                               rtol=0, atol=0, equal_nan=True)
-    assert torch.equal(records.cpu(), expected_records(occ.cpu()))
-
-
-def test_opcheck_free_space_with_records(device, gen):
-    occ = render_inputs(5, 300, torch.float64, device, gen, distinct=True).requires_grad_()
-    torch.library.opcheck(torch.ops.uno.render_free_space.default, (occ,))
-    _, records = torch.ops.uno.render_free_space(occ.detach())
-    grad = torch.randn(5, 300, generator=gen, dtype=torch.float64).to(device)
-    torch.library.opcheck(torch.ops.uno.render_free_space_backward.default, (grad, records))
-
-
 def test_threshold_output_does_not_require_grad(device, gen):
     occ = render_inputs(4, 30, torch.float32, device, gen).requires_grad_()
     assert not uno_ext.render_depth(occ, STEP, "threshold").requires_grad
@@ -294,19 +261,6 @@ def test_bad_grad_shape(device, mode, shape):
 def test_bad_grad_dtype(device):
     occ = torch.rand(3, 5, device=device)
     assert_backward_raises("grad", torch.rand(3, dtype=torch.float64, device=device), occ)
-
-
-@pytest.mark.parametrize("shape, dtype", [((3, 1), torch.int32), ((4, 4), torch.int32),
-                                          ((3, 4), torch.int64), ((12,), torch.int32)])
-def test_bad_free_space_records(device, shape, dtype):
-    grad = torch.rand(3, 5, device=device)  # float32: 4 words per 128 samples
-    records = torch.zeros(shape, dtype=dtype, device=device)
-    with pytest.raises((RuntimeError, ValueError), match="'records'"):
-        torch.ops.uno.render_free_space_backward(grad, records)
-    with FakeTensorMode() as fake:
-        with pytest.raises((RuntimeError, ValueError), match="'records'"):
-            torch.ops.uno.render_free_space_backward(fake.from_tensor(grad),
-                                                     fake.from_tensor(records))
 
 
 @cuda_only

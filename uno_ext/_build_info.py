@@ -12,8 +12,6 @@ OPS = (
     "deformable_gather_backward",
     "render_depth",
     "render_depth_backward",
-    "render_free_space",
-    "render_free_space_backward",
     "grid_raycast_first_hit",
     "grid_raycast_visibility",
 )

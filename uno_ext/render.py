@@ -10,8 +10,6 @@ from . import _checks
 MODES = ("threshold", "expected", "free_space")
 _OP = "render_depth"
 _BACKWARD_OP = "render_depth_backward"
-_FREE_SPACE_OP = "render_free_space"
-_FREE_SPACE_BACKWARD_OP = "render_free_space_backward"
 
 
 def _check_mode(op: str, mode) -> None:
@@ -19,11 +17,11 @@ def _check_mode(op: str, mode) -> None:
         _checks.fail(op, "mode", f'must be "threshold", "expected" or "free_space", got {mode!r}')
 
 
-def _check_occ(op: str, occ, name: str = "occ") -> None:
-    _checks.tensor(op, name, occ, dim=2, dtypes=_checks.FLOATS)
-    _checks.contiguous(op, name, occ)
+def _check_occ(op: str, occ) -> None:
+    _checks.tensor(op, "occ", occ, dim=2, dtypes=_checks.FLOATS)
+    _checks.contiguous(op, "occ", occ)
     if occ.shape[1] == 0:
-        _checks.fail(op, name, f"must have at least one sample per ray, got shape {tuple(occ.shape)}")
+        _checks.fail(op, "occ", f"must have at least one sample per ray, got shape {tuple(occ.shape)}")
 
 
 def _check_args(occ, step: float, mode: str, tau: float) -> None:
@@ -58,23 +56,11 @@ def render_depth(occ: torch.Tensor, step: float, mode: str, tau: float = 0.5) ->
             ``"expected"``: ``[R]`` expected depth (m) ``sum_i d_i T_i o_i`` with transmittance
             ``T_i = prod_{j<i} (1 - o_j)``; differentiable in ``occ``.
             ``"free_space"``: ``[R, S]`` ``1 - cummax(occ)`` along each ray; differentiable in
-            ``occ`` (ties in the running maximum go to the later sample, as in ``torch.cummax``);
-            computed by ``torch.ops.uno.render_free_space``, which also keeps the record bits (the
-            samples that take over the maximum) so that the backward reads only them and the
-            gradient.
+            ``occ`` (ties in the running maximum go to the later sample, as in ``torch.cummax``).
         tau: the threshold of ``"threshold"``, finite.
     """
     _check_args(occ, step, mode, tau)
-    if mode == "free_space":  # keeps its records, so the backward need not read occ again
-        return torch.ops.uno.render_free_space(occ)[0]
     return torch.ops.uno.render_depth(occ, step, mode, tau)
-
-
-def record_words(samples: int, dtype: torch.dtype) -> int:
-    """int32 words of ``render_free_space`` records per ray: one bit per sample, in chunks of
-    32 x V samples, V = 16 bytes / element size (csrc/render_depth.h gives the bit layout)."""
-    v = 16 // dtype.itemsize
-    return -(-samples // (32 * v)) * v
 
 
 @torch.library.register_fake("uno::render_depth")
@@ -87,23 +73,6 @@ def _render_depth_fake(occ, step, mode, tau=0.5):
 def _render_depth_backward_fake(grad, occ, step, mode):
     _check_backward_args(grad, occ, step, mode)
     return torch.empty_like(occ)
-
-
-@torch.library.register_fake("uno::render_free_space")
-def _render_free_space_fake(occ):
-    _check_occ(_FREE_SPACE_OP, occ)
-    return torch.empty_like(occ), occ.new_empty((occ.shape[0], record_words(occ.shape[1], occ.dtype)),
-                                                dtype=torch.int32)
-
-
-@torch.library.register_fake("uno::render_free_space_backward")
-def _render_free_space_backward_fake(grad, records):
-    _check_occ(_FREE_SPACE_BACKWARD_OP, grad, name="grad")
-    sizes = (grad.shape[0], record_words(grad.shape[1], grad.dtype))
-    _checks.tensor(_FREE_SPACE_BACKWARD_OP, "records", records, dim=2, sizes=sizes,
-                   dtypes=(torch.int32,))
-    _checks.same_device(_FREE_SPACE_BACKWARD_OP, "records", records, "grad", grad)
-    return torch.empty_like(grad)
 
 
 def _setup_context(ctx, inputs, output):
@@ -122,18 +91,3 @@ def _backward(ctx, grad):
 
 
 torch.library.register_autograd("uno::render_depth", _backward, setup_context=_setup_context)
-
-
-def _free_space_setup_context(ctx, inputs, output):
-    records = output[1]
-    ctx.mark_non_differentiable(records)
-    ctx.save_for_backward(records)
-
-
-def _free_space_backward(ctx, grad, _grad_records):
-    (records,) = ctx.saved_tensors
-    return torch.ops.uno.render_free_space_backward(grad.contiguous(), records)
-
-
-torch.library.register_autograd("uno::render_free_space", _free_space_backward,
-                                setup_context=_free_space_setup_context)
