@@ -81,3 +81,25 @@ def test_resume_after_sigkill_matches_the_uninterrupted_run(tmp_path, uninterrup
     for name, value in ref_state["model"].items():
         assert torch.equal(value, got_state["model"][name]), name
     assert torch.equal(ref_state["rng"][0]["torch"], got_state["rng"][0]["torch"])
+
+
+def test_resumed_event_file_sorts_after_a_same_second_predecessor(tmp_path):
+    # TensorBoard reads a run's event files in name order (creation second, host, pid, counter). A
+    # predecessor from another process that started in this very second, with a larger pid, would
+    # sort after a file created now; the trainer waits past that second first.
+    from torch.utils.tensorboard import SummaryWriter
+
+    from uno.train.trainer import _wait_past_event_files
+
+    before = SummaryWriter(str(tmp_path))
+    before.add_scalar("train/loss", 1.0, 0)
+    before.close()
+    (old,) = tmp_path.glob("events.out.tfevents.*")
+    parts = old.name.split(".")
+    parts[-2] = "9" * 12  # a pid that sorts after any real one
+    predecessor = old.rename(tmp_path / ".".join(parts))
+    _wait_past_event_files(tmp_path)
+    resumed = SummaryWriter(str(tmp_path))
+    resumed.close()
+    names = sorted(p.name for p in tmp_path.glob("events.out.tfevents.*"))
+    assert len(names) == 2 and names[0] == predecessor.name

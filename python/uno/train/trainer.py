@@ -27,6 +27,17 @@ from .schedule import lr_at, make_optimizer, make_scheduler
 MakeBatch = Callable[[list, List[int], torch.device], tuple]
 
 
+def _wait_past_event_files(tb_dir: Path) -> None:
+    """Waits (at most a second) until the clock is past the creation second of every TensorBoard
+    event file in ``tb_dir``. TensorBoard reads a run's files in name order, which starts with that
+    second: a resumed run's file created in its predecessor's second could sort first and make the
+    reader purge the resumed steps as out of order."""
+    seconds = [int(f.name.split(".")[3]) for f in tb_dir.glob("events.out.tfevents.*")
+               if f.name.split(".")[3].isdigit()]
+    if seconds:
+        time.sleep(max(0.0, max(seconds) + 1 - time.time()))
+
+
 def mix_seed(*parts: int) -> int:
     """A well-mixed 63-bit seed from integers (run seed, step, slot, ...)."""
     return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1, np.uint64)[0] >> 1)
@@ -127,7 +138,10 @@ class Trainer:
                             num_workers=self.cfg.data.num_workers,
                             generator=torch.Generator().manual_seed(run.seed),
                             pin_memory=self.device.type == "cuda")
-        writer = SummaryWriter(str(self.out_dir / "tb"), purge_step=self.step) if self.dist.is_main else None
+        writer = None
+        if self.dist.is_main:
+            _wait_past_event_files(self.out_dir / "tb")
+            writer = SummaryWriter(str(self.out_dir / "tb"), purge_step=self.step)
         bar = tqdm(total=end, initial=self.step, desc="train", unit="step",
                    disable=not (self.dist.is_main and run.progress))
         self.model.train()
