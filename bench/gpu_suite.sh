@@ -4,7 +4,8 @@
 # paper-preset training step. Results go to $OUT (default bench/out): results.md (tables),
 # tests.txt, sanitizer.txt, build.txt.
 #   usage: bash bench/gpu_suite.sh [STAGE ...]   stages: build tests sanitizer bench train (default: all),
-#   profile (bench/profile_ops.py: per-kernel time), and scaling (multi-GPU torchrun runs, SCALING_ARGS="--gpus 1 2 --curves 300")
+#   profile (bench/profile_ops.py: per-kernel time), and scaling (multi-GPU torchrun runs,
+#   SCALING_ARGS="--gpus 1 2 --curves 300")
 #   (sanitizer = memcheck + racecheck; racecheck alone is a stage too)
 #   TESTS="tests/test_gather.py ..." narrows the test stage; BENCHES="gather render" the bench stage.
 set -uo pipefail

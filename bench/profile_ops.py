@@ -56,9 +56,8 @@ def main() -> None:
         with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
             run()
             torch.cuda.synchronize()
-        kernels = sum(e.self_device_time_total for e in prof.key_averages()) / 1e3
-        print(f"\n## {label}: wall {wall * 1e3:.3f} ms (median of 10), "
-              f"CUDA kernels {kernels:.3f} ms")
+        # The table ends with the total CUDA time ("Self CUDA time total").
+        print(f"\n## {label}: wall {wall * 1e3:.3f} ms (median of 10)")
         print(prof.key_averages().table(sort_by="self_device_time_total", row_limit=args.rows,
                                         max_name_column_width=70))
 

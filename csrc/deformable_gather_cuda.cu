@@ -214,20 +214,21 @@ __device__ __forceinline__ void group_sum4(acc_t (&p)[4], unsigned mask) {
 
 // Cell order, pass 1: one group of L lanes per chunk of kChunk sorted samples (keys sorted, samples
 // their indices). Each lane first prepares kChunk / L samples (index, key, corner weights times the
-// sample weight); the group then walks the chunk in order, loading the next sample's grad_out row
-// while it uses the current one. partial (null: grad_value not wanted) gets, for each run of one
-// key, the four corner rows' sums [slot, 4, C]; grad_loc and grad_weight (either may be null) get
-// each sample's gradients from its four corner dot products. Loop bounds are uniform per group.
+// sample weight); the group then walks the chunk in order, kLoads grad_out rows requested at a
+// time. partial (null: grad_value not wanted) gets, for each run of one key, the four corner rows'
+// sums [slot, 4, C]; grad_loc and grad_weight (either may be null) get each sample's gradients
+// from its four corner dot products. Loop bounds are uniform per group.
 template <typename value_t, typename loc_t, int V, int L>
-__global__ void __launch_bounds__(kChunkThreads) chunk_backward_kernel(Dims n, int64_t count, const value_t* __restrict__ grad_out,
-                                      const value_t* __restrict__ value,
-                                      const loc_t* __restrict__ loc,
-                                      const loc_t* __restrict__ weight,
-                                      const int64_t* __restrict__ keys,
-                                      const int64_t* __restrict__ samples, Slots slots,
-                                      at::opmath_type<value_t>* __restrict__ partial,
-                                      loc_t* __restrict__ grad_loc,
-                                      loc_t* __restrict__ grad_weight) {
+__global__ void __launch_bounds__(kChunkThreads)
+    chunk_backward_kernel(Dims n, int64_t count, const value_t* __restrict__ grad_out,
+                          const value_t* __restrict__ value,
+                          const loc_t* __restrict__ loc,
+                          const loc_t* __restrict__ weight,
+                          const int64_t* __restrict__ keys,
+                          const int64_t* __restrict__ samples, Slots slots,
+                          at::opmath_type<value_t>* __restrict__ partial,
+                          loc_t* __restrict__ grad_loc,
+                          loc_t* __restrict__ grad_weight){
   using acc_t = at::opmath_type<value_t>;
   constexpr int P = kChunk / L;
   const int64_t num_keys = n.num_keys(), vectors = n.C / V;
@@ -363,7 +364,8 @@ __global__ void __launch_bounds__(kChunkThreads) chunk_backward_kernel(Dims n, i
 // of the runs of key (y - j / 2, x - j % 2) (its first run, then one per later chunk it reaches)
 // and writes the cell's grad_value row once, in the value dtype.
 template <typename value_t, int V>
-__global__ void combine_kernel(Dims n, int lanes, const at::opmath_type<value_t>* __restrict__ partial,
+__global__ void combine_kernel(Dims n, int lanes,
+                               const at::opmath_type<value_t>* __restrict__ partial,
                                const int64_t* __restrict__ starts, Slots slots,
                                value_t* __restrict__ grad_value) {
   using acc_t = at::opmath_type<value_t>;
@@ -477,9 +479,10 @@ int lanes_for(int64_t vectors) {
   return lanes;
 }
 
-unsigned int blocks_for(int64_t threads) {
+// Blocks for `work` items at `per_block` items a block (threads, or queries for the forward).
+unsigned int blocks_for(int64_t work, int64_t per_block = kThreads) {
   return static_cast<unsigned int>(
-      std::min<int64_t>(kMaxBlocks, std::max<int64_t>(1, (threads + kThreads - 1) / kThreads)));
+      std::min<int64_t>(kMaxBlocks, std::max<int64_t>(1, (work + per_block - 1) / per_block)));
 }
 
 Dims dims_of(const at::Tensor& value, const at::Tensor& loc) {
@@ -528,10 +531,9 @@ at::Tensor deformable_gather_cuda(const at::Tensor& value, const at::Tensor& loc
       with_vector_width<value_t>(n.C, {v, o}, [&](auto vec) {
         constexpr int V = decltype(vec)::value;
         const int lanes = lanes_for(n.C / V);
-        const unsigned int blocks = static_cast<unsigned int>(std::min<int64_t>(
-            kMaxBlocks, (n.B * n.Q + kBlockQueries - 1) / kBlockQueries));
-        forward_kernel<value_t, scalar_t, V><<<blocks, kThreads, 0, stream>>>(n, lanes, v, l, w,
-                                                                                ord, o);
+        forward_kernel<value_t, scalar_t, V>
+            <<<blocks_for(n.B * n.Q, kBlockQueries), kThreads, 0, stream>>>(n, lanes, v, l, w,
+                                                                            ord, o);
         C10_CUDA_KERNEL_LAUNCH_CHECK();
       });
     });
@@ -596,9 +598,8 @@ void backward_by_cell(const Dims& n, const value_t* g, const value_t* v, const l
     constexpr int V = decltype(vec)::value;
     with_cell_lanes(n.C / V, [&](auto lanes) {
       constexpr int L = decltype(lanes)::value;
-      const auto blocks = static_cast<unsigned int>(std::min<int64_t>(
-          kMaxBlocks, (chunks * L + kChunkThreads - 1) / kChunkThreads));
-      chunk_backward_kernel<value_t, loc_t, V, L><<<blocks, kChunkThreads, 0, stream>>>(
+      chunk_backward_kernel<value_t, loc_t, V, L>
+          <<<blocks_for(chunks * L, kChunkThreads), kChunkThreads, 0, stream>>>(
           n, samples, g, v, l, w, keys.const_data_ptr<int64_t>(), order.const_data_ptr<int64_t>(),
           slots, part, gl, gw);
       C10_CUDA_KERNEL_LAUNCH_CHECK();

@@ -217,7 +217,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> sample_cuda(
   const auto in = ray_inputs<scalar_t>(origins, points, times, pos_mask, neg_mask);
   const int tables = num_tables(balanced);
   const int64_t num_chunks = chunks(in.num_rays, kCudaChunk), stride = num_chunks + 1;
-  const cudaStream_t stream = at::cuda::getCurrentCUDAStream();
+  const at::cuda::CUDAStream stream = at::cuda::getCurrentCUDAStream();
   const auto long_opts = origins.options().dtype(at::kLong);
   at::Tensor count = at::empty({tables, stride}, long_opts);
   at::Tensor weight = at::empty({tables, stride}, origins.options().dtype(at::kDouble));
@@ -238,15 +238,16 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> sample_cuda(
                                    sizeof(int64_t), cudaMemcpyDeviceToHost, stream));
   }
   at::cuda::CUDAEvent sizes_ready;
-  sizes_ready.record(at::cuda::getCurrentCUDAStream());
+  sizes_ready.record(stream);
+  const auto check_sizes = [&] {
+    sizes_ready.synchronize();
+    check_table_sizes(sizes.data_ptr<int64_t>(), balanced, n_pos, n_neg);
+  };
 
   // Tables (and records) with room for every ray, or, for more than kUnsizedRays rays (whose
   // tables would take too much memory), of their sizes after a synchronization.
   const bool sized = in.num_rays > kUnsizedRays;
-  if (sized) {
-    sizes_ready.synchronize();
-    check_table_sizes(sizes.data_ptr<int64_t>(), balanced, n_pos, n_neg);
-  }
+  if (sized) check_sizes();
   int64_t capacity[2] = {in.num_rays, in.num_rays};
   for (int t = 0; sized && t < tables; ++t) capacity[t] = sizes.data_ptr<int64_t>()[t];
   const Tables tab = make_tables(capacity, balanced, n_pos, delta, seed, origins.options());
@@ -282,10 +283,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> sample_cuda(
         std::get<2>(outputs).data_ptr<int64_t>());
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   }
-  if (!sized) {
-    sizes_ready.synchronize();
-    check_table_sizes(sizes.data_ptr<int64_t>(), balanced, n_pos, n_neg);
-  }
+  if (!sized) check_sizes();
   return outputs;
 }
 

@@ -32,8 +32,8 @@ def _wait_past_event_files(tb_dir: Path) -> None:
     event file in ``tb_dir``. TensorBoard reads a run's files in name order, which starts with that
     second: a resumed run's file created in its predecessor's second could sort first and make the
     reader purge the resumed steps as out of order."""
-    seconds = [int(f.name.split(".")[3]) for f in tb_dir.glob("events.out.tfevents.*")
-               if f.name.split(".")[3].isdigit()]
+    stamps = [f.name.split(".")[3] for f in tb_dir.glob("events.out.tfevents.*")]
+    seconds = [int(t) for t in stamps if t.isdigit()]
     if seconds:
         time.sleep(max(0.0, max(seconds) + 1 - time.time()))
 
