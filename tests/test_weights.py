@@ -111,6 +111,26 @@ def test_uno_weights_converts_a_training_checkpoint_with_its_provenance(small, t
     _same_weights(small, forecaster.model, rtol=0, atol=0)
 
 
+def test_uno_weights_writes_a_bf16_evaluation_checkpoint_that_loads_as_the_model(small, tmp_path):
+    from uno.cli import main
+    from uno.train import load_checkpoint, load_model
+
+    cfg: TrainConfig = load_config("small")
+    save_checkpoint(tmp_path / "checkpoint.pt", {"model": small.state_dict(), "optimizer": {"x": torch.ones(3)},
+                                                 "scheduler": {}, "step": 9, "sampler": {}, "rng": rng_state(),
+                                                 "config": cfg.to_dict()})
+    main(["weights", "--checkpoint", str(tmp_path / "checkpoint.pt"), "--out", str(tmp_path / "eval.pt"), "--bf16"])
+    state = load_checkpoint(tmp_path / "eval.pt")
+    assert state["optimizer"] == {} and state["step"] == 9 and state["config"] == cfg.to_dict()
+    floats = [v for v in state["model"].values() if v.is_floating_point()]
+    assert floats and all(v.dtype == torch.bfloat16 for v in floats)
+    model = load_model(tmp_path / "eval.pt")
+    for k, v in small.state_dict().items():  # float32 again, each weight its bf16 rounding
+        got = model.state_dict()[k]
+        assert got.dtype == v.dtype
+        torch.testing.assert_close(got, v.to(torch.bfloat16).to(v.dtype), rtol=0, atol=0)
+
+
 def test_a_checkpoint_is_a_path_or_the_name_of_shipped_weights(tmp_path):
     from uno.model.weights import resolve, shipped_names
 

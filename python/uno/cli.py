@@ -304,7 +304,8 @@ def export(args: argparse.Namespace) -> None:
 
 def _weights_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", required=True, help="a training checkpoint (uno train / uno demo)")
-    p.add_argument("--out", required=True, help="output .safetensors file (a .txt with its provenance beside it)")
+    p.add_argument("--out", required=True, help="output .safetensors file (a .txt with its provenance beside it), or "
+                                                ".pt: an evaluation checkpoint (weights, config, no optimizer)")
     p.add_argument("--bf16", action="store_true", help="store floating-point weights in bfloat16 (half the size)")
     p.add_argument("--note", action="append", default=[], metavar="key=value",
                    help="provenance to record (command, commit, card, wall time...); repeatable")
@@ -312,11 +313,16 @@ def _weights_arguments(p: argparse.ArgumentParser) -> None:
 
 def weights(args: argparse.Namespace) -> None:
     """A training checkpoint -> a weights-only safetensors file and its provenance text (uno.jobs.weights)."""
-    from uno.jobs.weights import export_weights
+    from uno.jobs.weights import export_weights, slim_checkpoint
 
     _existing(args.checkpoint, "checkpoint")
+    if args.out.endswith(".pt"):
+        if args.note:
+            raise UsageError("argument '--note' is for .safetensors weights; an evaluation checkpoint (.pt) has none")
+        slim_checkpoint(args.checkpoint, args.out, bf16=args.bf16)
+        return
     if not args.out.endswith(".safetensors"):
-        raise UsageError(f"argument '--out' must end in .safetensors, got '{args.out}'")
+        raise UsageError(f"argument '--out' must end in .safetensors or .pt, got '{args.out}'")
     notes = {}
     for item in args.note:
         key, sep, value = item.partition("=")

@@ -1,10 +1,13 @@
 """``uno weights``: a training checkpoint -> a weights-only ``.safetensors`` file (``uno.model.weights``) and
 beside it ``<name>.txt``, its provenance in plain ``key: value`` lines (the training command, commit, card,
 steps, wall time and final losses as given, and what the file itself says: preset, window, size, sha256).
+Or -> an evaluation checkpoint (``.pt``): the training checkpoint's format with its model weights alone (no
+optimizer, so it cannot resume), optionally in bfloat16, which every command that reads a checkpoint takes.
 """
 
 import hashlib
 import json
+from pathlib import Path
 from typing import Dict, Mapping
 
 import torch
@@ -12,6 +15,7 @@ import torch
 from uno.forecaster import training_window
 from uno.model.weights import read_header, save_weights
 from uno.train import load_checkpoint, load_model
+from uno.train.checkpoint import save_checkpoint
 from uno.train.config import TrainConfig, from_dict
 
 
@@ -36,3 +40,16 @@ def export_weights(checkpoint, out, notes: Mapping[str, str] = (), bf16: bool = 
     print(f"{path} ({path.stat().st_size / 1e6:.1f} MB, preset '{header['preset']}', step {state['step']}) "
           f"and {text}")
     return lines
+
+
+def slim_checkpoint(checkpoint, out, bf16: bool = False) -> int:
+    """Writes ``out``: ``checkpoint`` with its model weights (bfloat16 with ``bf16``), config and step only;
+    returns its size in bytes. ``load_model`` casts the weights back to float32."""
+    state = load_checkpoint(checkpoint)
+    model = {k: v.to(torch.bfloat16) if bf16 and v.is_floating_point() else v for k, v in state["model"].items()}
+    save_checkpoint(out, {"model": model, "optimizer": {}, "scheduler": {}, "step": state["step"], "sampler": {},
+                          "rng": state["rng"], "config": state["config"]})
+    size = Path(out).stat().st_size
+    print(f"{out} ({size / 1e6:.1f} MB, {'bfloat16' if bf16 else 'float32'} weights of step {state['step']}, "
+          f"no optimizer state)")
+    return size

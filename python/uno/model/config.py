@@ -131,9 +131,11 @@ def _positive(name: str, v, integer: bool = False) -> None:
 PRESETS = {
     # Paper scale: 1280 x 1600 BEV cells of 0.15625 m, Z of 320 x 400 x 128.
     "paper": ModelConfig(),
-    # The paper's region and architecture at twice the voxel (0.3125 m): 640 x 800 BEV cells, Z of
-    # 160 x 200 x 128, for a results run on one GPU in minutes (configs/medium.yaml).
-    "medium": ModelConfig(voxel_size=0.3125),
+    # The paper's region, F, layer counts and decoder at twice the voxel (0.3125 m): 640 x 800 BEV cells,
+    # Z of 160 x 200 x 128, for a results run on one GPU in minutes (configs/medium.yaml). Two of the
+    # choices the paper leaves open are smaller (K = 2 dynamic kernels, 3 attention layers): 7.8 M
+    # parameters, so that its bf16 weights (14.8 MiB) fit the 16 MB a committed checkpoint may take.
+    "medium": ModelConfig(voxel_size=0.3125, dynamic_kernels=2, msda_layers=3),
     # The same architecture for 2 CPU cores: a 40 m x 40 m ROI (ahead-biased like the paper's) at
     # 0.3125 m -> 128 x 128 cells, Z of 32 x 32 x 32.
     "small": ModelConfig(
