@@ -40,6 +40,7 @@ CASES = [
     (["train", "optim.lr"], 2, "uno train", "must look like 'section.key=value'"),
     (["demo", "loss.n_poss=3"], 2, "uno demo", "unknown keys ['n_poss']"),
     (["demo", "--steps", "many"], 2, "uno demo", "invalid int value: 'many'"),
+    (["demo", "--reference", "{weights}", "--no-reference"], 2, "uno demo", "exclude each other"),
     (["eval", "--checkpoint", "{missing}"], 2, "uno eval", "does not exist"),
     (["eval", "--checkpoint", "{corrupt}"], 1, "uno eval", "is truncated or corrupt"),
     (["eval", "--checkpoint", "{weights}", "--renderer", "huge"], 2, "uno eval", "invalid choice: 'huge'"),

@@ -91,7 +91,9 @@ def train(args: argparse.Namespace) -> None:
 def _demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs/demo", help="output folder")
     p.add_argument("--steps", type=int, default=None, help="training steps (default: the small preset's)")
-    p.add_argument("--reference", help="weights to score and draw beside this run (.safetensors or shipped name)")
+    p.add_argument("--reference", help="weights to score and draw beside this run (.safetensors or shipped name; "
+                                       "default: the shipped GPU-trained uno_small)")
+    p.add_argument("--no-reference", action="store_true", help="score and draw this run's CPU model alone")
     p.add_argument("overrides", nargs="*", metavar="section.key=value", help="small-config overrides")
 
 
@@ -101,9 +103,14 @@ def demo(args: argparse.Namespace) -> None:
 
     extra = [f"optim.total_steps={args.steps}"] if args.steps else []
     _config("small", [f"run.out_dir={args.out}", *extra, *args.overrides])  # a bad override is a usage error
-    if args.reference:
-        _checkpoint(args.reference)
-    run_demo(args.out, steps=args.steps, overrides=args.overrides, reference=args.reference)
+    from uno.jobs.demo import default_reference
+
+    if args.reference and args.no_reference:
+        raise UsageError("arguments '--reference' and '--no-reference' exclude each other")
+    reference = None if args.no_reference else args.reference or default_reference()
+    if reference:
+        _checkpoint(reference)
+    run_demo(args.out, steps=args.steps, overrides=args.overrides, reference=reference)
 
 
 BASELINE_FLAGS = {"unbalanced": "Unbalanced UnO", "free-space": "Free-Space-Rendering",

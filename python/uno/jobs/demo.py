@@ -1,8 +1,9 @@
 """``uno demo``, the main job: synthetic logs -> train the ``small`` preset on the CPU -> held-out
 forecasts scored against the exact oracle (occupancy AP, beside persistence) and against RayTracing (point
 cloud L1 / AbsRel at 1, 2, 3 s) -> pictures: an animated BEV forecast beside the oracle (GIF) and a point
-cloud forecast picture. ``--reference NAME`` scores and draws given weights (a ``.safetensors`` file or
-weights shipped in ``uno/checkpoints/``) beside the CPU run.
+cloud forecast picture. The reference model, the GPU-trained weights shipped as ``uno_small``
+(``docs/reference/train.sh``), is scored and drawn beside the CPU run; ``--reference NAME`` names other weights
+(a ``.safetensors`` file or weights shipped in ``uno/checkpoints/``).
 """
 
 import json
@@ -19,7 +20,7 @@ from uno.eval.occupancy import OccupancyEvalConfig, evaluate, format_results
 from uno.eval.pointcloud_metrics import depth_errors
 from uno.forecaster import Forecaster
 from uno.model.renderer import RendererConfig
-from uno.model.weights import preset_of
+from uno.model.weights import preset_of, shipped_names
 from uno.train.build import build_dataset, build_trainer
 from uno.train.config import load_config
 from uno.viz.pointcloud import plot_pointcloud_forecast
@@ -30,6 +31,12 @@ from .forecast import ForecastOptions, nearest_sweeps, run_forecast
 HELD_OUT_WINDOWS = 8
 PICTURES = 2
 POINT_TIMES = (1.0, 2.0, 3.0)  # s: the point cloud forecasts scored and drawn
+REFERENCE = "uno_small"  # the shipped GPU-trained weights of the small preset
+
+
+def default_reference() -> Optional[str]:
+    """The shipped reference weights' name, or None where this install ships none."""
+    return REFERENCE if REFERENCE in shipped_names() else None
 
 
 def run_demo(out_dir, steps: Optional[int] = None, overrides: Sequence[str] = (),
