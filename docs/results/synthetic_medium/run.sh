@@ -5,8 +5,12 @@
 # repository root:  bash docs/results/synthetic_medium/run.sh STAGE [OUT]      (OUT default runs/synthetic_medium)
 # Stages, in order:
 #   AB  UnO and Unbalanced UnO trained side by side (uno train --config medium) -> OUT/ckpt/uno.pt, unbalanced.pt
-#   CD  Free-Space-Rendering and Depth-Rendering, side by side, same data and schedule (needs OUT/ckpt/uno.pt
-#       for the config) -> OUT/ckpt/free_space_rendering.pt, depth_rendering.pt
+#   CD  Free-Space-Rendering and Depth-Rendering, same data and schedule (needs OUT/ckpt/uno.pt for the
+#       config), and beside them the 4D-Occ-style baseline (configs/4docc_medium.yaml, OCC4D_CONFIG names
+#       another) -> OUT/ckpt/free_space_rendering.pt, depth_rendering.pt, 4docc.pt
+#   R   geometric 4D occupancy (uno eval-recall: recall at precision 0.7 per class) of the four world models
+#       and 4D-Occ where OUT/ckpt/4docc.pt exists -> OUT/recall/recall.{md,json}, recall_per_class.png;
+#       RECALL_ARGS adds uno eval-recall options
 #   E   the renderers (early stopping) and every method on the whole held-out split, both protocols,
 #       breakdowns and paired bootstrap -> OUT/eval/results.{md,json}
 # OUT/ckpt/*.pt are evaluation checkpoints (`uno weights --out X.pt --bf16`: bf16 weights and the config, no
@@ -18,7 +22,7 @@
 # options to E (quick options are named in the tables' header); CONFIG (default medium) names the config
 # (CONFIG=small with a tiny EXTRA is a CPU smoke test of this script); INSTALL=0 skips the install.
 set -euo pipefail
-STAGE=${1:?usage: run.sh AB|CD|E [OUT]}
+STAGE=${1:?usage: run.sh AB|CD|E|R [OUT]}
 OUT=${2:-runs/synthetic_medium}
 LIMIT=${LIMIT:-330}
 PY=${PY:-python}
@@ -44,12 +48,12 @@ cfg = load_config(sys.argv[1], sys.argv[2:] + ["data.num_workers=16"])
 for seed in (cfg.run.seed, cfg.run.seed + HELD_OUT_SEED_OFFSET):
     print(f"seed {seed}: {len(build_dataset(cfg.data, seed))} windows cached", flush=True)' "$CONFIG" "${EXTRA_ARGS[@]}"
 
-side_by_side() {  # two commands at once; fails if either fails, except for a stop at the time limit (124)
-  "$1" > "$OUT/$STAGE-1.log" 2>&1 & first=$!
-  "$2" > "$OUT/$STAGE-2.log" 2>&1 & second=$!
-  set +e; wait "$first"; rc1=$?; wait "$second"; rc2=$?; set -e
-  tail -n 3 "$OUT/$STAGE-1.log" "$OUT/$STAGE-2.log"
-  for rc in "$rc1" "$rc2"; do
+together() {  # commands at once; fails if one fails, except for a stop at the time limit (124)
+  local pids=() i=0 rc
+  for cmd in "$@"; do i=$((i + 1)); "$cmd" > "$OUT/$STAGE-$i.log" 2>&1 & pids+=($!); done
+  set +e; local codes=(); for pid in "${pids[@]}"; do wait "$pid"; codes+=($?); done; set -e
+  for i in $(seq 1 $#); do tail -n 3 "$OUT/$STAGE-$i.log"; done
+  for rc in "${codes[@]}"; do
     if [ "$rc" = 124 ]; then echo "a training of stage $STAGE stopped at the ${LIMIT} s limit"
     elif [ "$rc" != 0 ]; then return "$rc"; fi
   done
@@ -61,6 +65,10 @@ train() {  # $1: run folder name, then overrides
 }
 uno_model() { train uno; }
 unbalanced() { train unbalanced loss.mode=unbalanced; }
+occ4d() {
+  timeout --signal=TERM "$LIMIT" "${UNO[@]}" train --config "${OCC4D_CONFIG:-4docc_medium}" --out "$OUT/4docc" --resume \
+    run.progress=false "${EXTRA_ARGS[@]}"
+}
 baseline() {
   timeout --signal=TERM "$LIMIT" "${UNO[@]}" eval --checkpoint "$CKPT/uno.pt" --out "$OUT/baselines" \
     --train-only "$1" run.progress=false "${EXTRA_ARGS[@]}"
@@ -75,20 +83,27 @@ export_ckpt() {  # $1 source checkpoint, $2 name
 
 case "$STAGE" in
   AB)
-    side_by_side uno_model unbalanced
+    together uno_model unbalanced
     export_ckpt "$OUT/uno/checkpoint.pt" uno
     export_ckpt "$OUT/unbalanced/checkpoint.pt" unbalanced ;;
   CD)
-    side_by_side free_space depth_rendering
+    together free_space depth_rendering occ4d
     export_ckpt "$OUT/baselines/free_space_rendering.pt" free_space_rendering
-    export_ckpt "$OUT/baselines/depth_rendering.pt" depth_rendering ;;
+    export_ckpt "$OUT/baselines/depth_rendering.pt" depth_rendering
+    export_ckpt "$OUT/4docc/checkpoint.pt" 4docc ;;
+  R)
+    models=(--checkpoint "UnO=$CKPT/uno.pt" --checkpoint "Unbalanced UnO=$CKPT/unbalanced.pt"
+            --checkpoint "Free-Space-Rendering=$CKPT/free_space_rendering.pt"
+            --checkpoint "Depth-Rendering=$CKPT/depth_rendering.pt")
+    if [ -f "$CKPT/4docc.pt" ]; then models+=(--checkpoint "4D-Occ=$CKPT/4docc.pt"); fi
+    "${UNO[@]}" eval-recall "${models[@]}" --out "$OUT/recall" ${RECALL_ARGS:-} 2>&1 | tee -a "$OUT/R.log" ;;
   E)
     mkdir -p "$OUT/eval"
     "${UNO[@]}" eval --checkpoint "$CKPT/uno.pt" --out "$OUT/eval" --unbalanced "$CKPT/unbalanced.pt" \
       --free-space "$CKPT/free_space_rendering.pt" --depth-rendering "$CKPT/depth_rendering.pt" \
       "${EVAL_OPTIONS[@]}" run.progress=false "${EXTRA_ARGS[@]}" 2>&1 | tee -a "$OUT/E.log" ;;
   *)
-    echo "unknown stage $STAGE (AB, CD, E)"; exit 2 ;;
+    echo "unknown stage $STAGE (AB, CD, E, R)"; exit 2 ;;
 esac
 echo "stage $STAGE done in $(( $(date +%s) - start )) s on $(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null || echo cpu)" \
   | tee -a "$OUT/stages.txt"
