@@ -69,15 +69,19 @@ def test_demo_writes_checkpoint_logs_pictures_and_score(tmp_path, capsys):
     assert "persistence" in out and "on moving objects the model" in out and "held-out protocol" in out
     assert "point cloud forecast" in out and "RayTracing" in out
     names = {p.name for p in tmp_path.iterdir()}
-    assert {"checkpoint.pt", "tb", "forecast_model", "score.json"} <= names
-    for window in ("window_0", "window_1"):
-        assert {"bev.gif", "bev.png", "points.png", "bev.npz", "points.npz"} <= \
-            {p.name for p in (tmp_path / "forecast_model" / window).iterdir()}
+    # The shipped GPU-trained weights (uno_small) are scored and drawn beside the CPU run by default.
+    assert {"checkpoint.pt", "tb", "forecast_model", "forecast_reference", "score.json"} <= names
+    assert "\nreference:" in out and "this run's model:" in out
+    for folder in ("forecast_model", "forecast_reference"):
+        for window in ("window_0", "window_1"):
+            assert {"bev.gif", "bev.png", "points.png", "bev.npz", "points.npz"} <= \
+                {p.name for p in (tmp_path / folder / window).iterdir()}
     score = json.loads((tmp_path / "score.json").read_text())
-    for t in ("1", "2", "3"):
-        row = score["pointclouds"]["model"][t]
-        assert row["rays"] > 0 and row["RayTracing"]["l1_m"] > 0 and row["model"]["l1_m"] > 0
-    for method in ("model", "persistence"):
+    for name in ("model", "reference"):
+        for t in ("1", "2", "3"):
+            row = score["pointclouds"][name][t]
+            assert row["rays"] > 0 and row["RayTracing"]["l1_m"] > 0 and row["model"]["l1_m"] > 0
+    for method in ("model", "reference", "persistence"):
         for subset in ("all", "moving"):
             assert 0.0 <= score[method][subset]["ap"] <= 1.0
             assert 0.0 <= score[method][subset]["ap_forecast"] <= 1.0

@@ -142,3 +142,21 @@ def test_a_checkpoint_is_a_path_or_the_name_of_shipped_weights(tmp_path):
         resolve("no-such-weights")
     with pytest.raises(FileNotFoundError, match="neither a file nor"):
         Forecaster.from_checkpoint(tmp_path / "gone.safetensors")
+
+
+def test_the_shipped_reference_is_small_weights_only_and_says_how_it_was_made():
+    import hashlib
+
+    from uno.model.weights import resolve, shipped_names
+
+    assert "uno_small" in shipped_names()
+    path = resolve("uno_small")
+    assert path.stat().st_size <= 16e6
+    text = dict(line.split(": ", 1) for line in path.with_suffix(".txt").read_text().splitlines())
+    for key in ("command", "commit", "card", "steps", "wall_time_s", "final_train_loss"):
+        assert text.get(key), key
+    assert "docs/reference/train.sh" in text["command"] and text["card"].startswith("NVIDIA")
+    assert text["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+    model, header = load_weights(path)  # safetensors: no pickle is read
+    assert header["preset"] == "small" and int(header["info"]["steps"]) == int(text["steps"])
+    assert all(torch.isfinite(p).all() for p in model.parameters())
