@@ -11,6 +11,7 @@
 #include <cmath>
 #include <cstdint>
 #include <initializer_list>
+#include <optional>
 #include <vector>
 
 #if defined(__CUDACC__)
@@ -71,9 +72,14 @@ inline void check_same_device(const at::Tensor& t, const at::Tensor& ref, const 
                 "' (", ref.device(), "), got ", t.device());
 }
 
-inline void check_contiguous(const at::Tensor& t, const char* op, const char* name) {
-  UNO_CHECK_ARG(t.is_contiguous(), op, name, "must be contiguous, got strides ", t.strides(),
-                " for shape ", t.sizes());
+// The kernels index their tensors as dense row-major buffers, but every entry point accepts
+// inputs of any strides (a transposed view, a slice, the layout torch.compile picked for a saved
+// tensor): it reads such an input through a contiguous copy, and uses a contiguous one as it is,
+// with no copy. None (an undefined tensor) stays undefined, for the checks to name.
+inline at::Tensor dense(const at::Tensor& t) { return t.defined() ? t.contiguous() : t; }
+
+inline std::optional<at::Tensor> dense(const std::optional<at::Tensor>& t) {
+  return t.has_value() ? std::optional<at::Tensor>(dense(*t)) : std::nullopt;
 }
 
 inline void check_device(const at::Tensor& t, const char* op, const char* name,

@@ -221,8 +221,10 @@ void backward_kernel(const BackwardArgs<value_t, loc_t>& a) {
 
 }  // namespace
 
-at::Tensor deformable_gather_cpu(const at::Tensor& value, const at::Tensor& loc,
-                                 const std::optional<at::Tensor>& weight) {
+at::Tensor deformable_gather_cpu(const at::Tensor& value_in, const at::Tensor& loc_in,
+                                 const std::optional<at::Tensor>& weight_in) {
+  const at::Tensor value = dense(value_in), loc = dense(loc_in);
+  const std::optional<at::Tensor> weight = dense(weight_in);
   gather::check_inputs(kForward, value, loc, weight);
   check_device(value, kForward, "value", c10::DeviceType::CPU);
   const Shape n(value, loc);
@@ -241,8 +243,10 @@ at::Tensor deformable_gather_cpu(const at::Tensor& value, const at::Tensor& loc,
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> deformable_gather_backward_cpu(
-    const at::Tensor& grad_out, const at::Tensor& value, const at::Tensor& loc,
-    const std::optional<at::Tensor>& weight, std::array<bool, 3> output_mask) {
+    const at::Tensor& grad_out_in, const at::Tensor& value_in, const at::Tensor& loc_in,
+    const std::optional<at::Tensor>& weight_in, std::array<bool, 3> output_mask) {
+  const at::Tensor grad_out = dense(grad_out_in), value = dense(value_in), loc = dense(loc_in);
+  const std::optional<at::Tensor> weight = dense(weight_in);
   gather::check_inputs(kBackward, value, loc, weight);
   check_device(value, kBackward, "value", c10::DeviceType::CPU);
   gather::check_grad_out(kBackward, grad_out, value, loc);

@@ -1,21 +1,21 @@
 // deformable_gather: bilinear samples of a channels-last map, weighted and summed over K samples.
 //
 // Args:
-//   value  [B, H, W, C]  float32 | float64 | bfloat16 | float16, contiguous (channels-last map),
-//                        H, W >= 1.
-//   loc    [B, Q, K, 2]  float32 | float64, contiguous, pixel units: loc[..., 0] = x along W
+//   value  [B, H, W, C]  float32 | float64 | bfloat16 | float16 (channels-last map), H, W >= 1.
+//   loc    [B, Q, K, 2]  float32 | float64, pixel units: loc[..., 0] = x along W
 //                        (columns), loc[..., 1] = y along H (rows). Pixel (row i, column j) has its
 //                        centre at (j + 0.5, i + 0.5); the map is zero outside [0, W) x [0, H).
 //                        A non-finite entry makes its sample contribute zero (and get zero
 //                        gradient).
-//   weight [B, Q, K]     loc's dtype, contiguous, or none (all ones).
+//   weight [B, Q, K]     loc's dtype, or none (all ones).
+//   Any strides (common.h's dense): a non-contiguous input is read through a contiguous copy.
 // Returns:
 //   out    [B, Q, C]     value's dtype, out[b, q] = sum_k weight[b, q, k] * bilinear(value[b],
 //                        loc[b, q, k]), accumulated in float32 (float64 for a float64 value).
 //   With K = 1 and no weight this is F.grid_sample(mode="bilinear", padding_mode="zeros",
 //   align_corners=False) at grid = 2 * loc / [W, H] - 1.
 //
-// Backward: grad_out [B, Q, C] (value's dtype, contiguous) and output_mask [3] give
+// Backward: grad_out [B, Q, C] (value's dtype, any strides) and output_mask [3] give
 //   grad_value  [B, H, W, C] value's dtype (accumulated in float32, float64 for float64),
 //   grad_loc    [B, Q, K, 2] loc's dtype,
 //   grad_weight [B, Q, K]    loc's dtype (for weight = ones when weight is none);
@@ -116,7 +116,6 @@ inline void check_inputs(const char* op, const at::Tensor& value, const at::Tens
                          const std::optional<at::Tensor>& weight) {
   check_dim(value, op, "value", 4);
   check_dtype(value, op, "value", {at::kFloat, at::kDouble, at::kBFloat16, at::kHalf});
-  check_contiguous(value, op, "value");
   UNO_CHECK_ARG(value.size(1) > 0 && value.size(2) > 0, op, "value",
                 "must have a non-empty map (H, W >= 1), got shape ", value.sizes());
   check_dim(loc, op, "loc", 4);
@@ -124,14 +123,12 @@ inline void check_inputs(const char* op, const at::Tensor& value, const at::Tens
   check_size(loc, op, "loc", 0, value.size(0));
   check_size(loc, op, "loc", 3, 2);
   check_same_device(loc, value, op, "loc", "value");
-  check_contiguous(loc, op, "loc");
   if (weight.has_value()) {
     const at::Tensor& w = *weight;
     check_dim(w, op, "weight", 3);
     check_same_dtype(w, loc, op, "weight", "loc");
     for (int64_t d = 0; d < 3; ++d) check_size(w, op, "weight", d, loc.size(d));
     check_same_device(w, value, op, "weight", "value");
-    check_contiguous(w, op, "weight");
   }
 }
 
@@ -143,7 +140,6 @@ inline void check_grad_out(const char* op, const at::Tensor& grad_out, const at:
   check_size(grad_out, op, "grad_out", 1, loc.size(1));
   check_size(grad_out, op, "grad_out", 2, value.size(3));
   check_same_device(grad_out, value, op, "grad_out", "value");
-  check_contiguous(grad_out, op, "grad_out");
 }
 
 }  // namespace gather

@@ -474,8 +474,10 @@ bool cell_ordered(const at::Tensor& value) {
   return value.size(3) * value.element_size() >= kCellOrderBytes;
 }
 
-at::Tensor deformable_gather_cuda(const at::Tensor& value, const at::Tensor& loc,
-                                  const std::optional<at::Tensor>& weight) {
+at::Tensor deformable_gather_cuda(const at::Tensor& value_in, const at::Tensor& loc_in,
+                                  const std::optional<at::Tensor>& weight_in) {
+  const at::Tensor value = dense(value_in), loc = dense(loc_in);
+  const std::optional<at::Tensor> weight = dense(weight_in);
   check_device(value, kForward, "value", c10::DeviceType::CUDA);
   gather::check_inputs(kForward, value, loc, weight);
   const c10::cuda::CUDAGuard guard(value.device());
@@ -600,8 +602,10 @@ void backward_by_sample(const Dims& n, const value_t* g, const value_t* v, const
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> deformable_gather_backward_cuda(
-    const at::Tensor& grad_out, const at::Tensor& value, const at::Tensor& loc,
-    const std::optional<at::Tensor>& weight, std::array<bool, 3> output_mask) {
+    const at::Tensor& grad_out_in, const at::Tensor& value_in, const at::Tensor& loc_in,
+    const std::optional<at::Tensor>& weight_in, std::array<bool, 3> output_mask) {
+  const at::Tensor grad_out = dense(grad_out_in), value = dense(value_in), loc = dense(loc_in);
+  const std::optional<at::Tensor> weight = dense(weight_in);
   check_device(value, kBackward, "value", c10::DeviceType::CUDA);
   gather::check_inputs(kBackward, value, loc, weight);
   gather::check_grad_out(kBackward, grad_out, value, loc);

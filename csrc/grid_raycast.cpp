@@ -21,13 +21,11 @@ void check_rays(const char* op, const at::Tensor& origins, const at::Tensor& end
   check_size(origins, op, "origins", 1, 3);
   check_dtype(origins, op, "origins", {at::kFloat, at::kDouble});
   check_device(origins, op, "origins", device);
-  check_contiguous(origins, op, "origins");
   check_dim(ends, op, ends_name, 2);
   check_size(ends, op, ends_name, 0, origins.size(0));
   check_size(ends, op, ends_name, 1, 3);
   check_same_dtype(ends, origins, op, ends_name, "origins");
   check_same_device(ends, origins, op, ends_name, "origins");
-  check_contiguous(ends, op, ends_name);
 }
 
 GridSpec grid_spec(const char* op, c10::ArrayRef<double> lower, c10::ArrayRef<double> voxel_size,
@@ -56,7 +54,6 @@ GridSpec check_first_hit_args(const at::Tensor& origins, const at::Tensor& ends,
   check_dim(occupancy, kFirstHitOp, "occupancy", 3);
   check_dtype(occupancy, kFirstHitOp, "occupancy", {at::kBool});
   check_same_device(occupancy, origins, kFirstHitOp, "occupancy", "origins");
-  check_contiguous(occupancy, kFirstHitOp, "occupancy");
   const int64_t n[3] = {occupancy.size(2), occupancy.size(1), occupancy.size(0)};
   return grid_spec(kFirstHitOp, lower, voxel_size, n);
 }
@@ -84,9 +81,11 @@ void for_each_ray(const at::Tensor& origins, const at::Tensor& ends, const PerRa
 
 }  // namespace
 
-at::Tensor grid_raycast_first_hit_cpu(const at::Tensor& origins, const at::Tensor& ends,
-                                      const at::Tensor& occupancy, c10::ArrayRef<double> lower,
+at::Tensor grid_raycast_first_hit_cpu(const at::Tensor& origins_in, const at::Tensor& ends_in,
+                                      const at::Tensor& occupancy_in, c10::ArrayRef<double> lower,
                                       c10::ArrayRef<double> voxel_size) {
+  const at::Tensor origins = dense(origins_in), ends = dense(ends_in),
+                   occupancy = dense(occupancy_in);
   const raycast::GridSpec g = raycast::check_first_hit_args(origins, ends, occupancy, lower,
                                                             voxel_size, c10::DeviceType::CPU);
   at::Tensor depth = at::empty({origins.size(0)}, origins.options());
@@ -97,10 +96,12 @@ at::Tensor grid_raycast_first_hit_cpu(const at::Tensor& origins, const at::Tenso
   return depth;
 }
 
-at::Tensor grid_raycast_visibility_cpu(const at::Tensor& origins, const at::Tensor& points,
+at::Tensor grid_raycast_visibility_cpu(const at::Tensor& origins_in,
+                                       const at::Tensor& points_in,
                                        c10::ArrayRef<double> lower,
                                        c10::ArrayRef<double> voxel_size,
                                        c10::ArrayRef<int64_t> shape) {
+  const at::Tensor origins = dense(origins_in), points = dense(points_in);
   const raycast::GridSpec g = raycast::check_visibility_args(origins, points, lower, voxel_size,
                                                              shape, c10::DeviceType::CPU);
   at::Tensor codes = at::zeros({shape[2], shape[1], shape[0]}, origins.options().dtype(at::kByte));

@@ -14,6 +14,8 @@
 // difference that can be zero or multiplies by an infinite reciprocal, so subnormal directions and
 // voxel sizes give no NaN, and lengths use a scaled norm (no overflow below 1.8e308 m).
 //
+// Tensors of any strides (common.h's dense): a non-contiguous one is read through a copy.
+//
 // grid_raycast_first_hit(origins [R, 3], ends [R, 3] (float32 | float64), occupancy [nz, ny, nx]
 //                        bool, lower [3], voxel_size [3]) -> depth [R] (origins' dtype, metres)
 //   Distance from the origin to where the segment first enters an occupied cell (0 when it starts

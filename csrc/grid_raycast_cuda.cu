@@ -37,9 +37,11 @@ void launch_rays(const at::Tensor& origins, const at::Tensor& ends, const PerRay
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
-at::Tensor grid_raycast_first_hit_cuda(const at::Tensor& origins, const at::Tensor& ends,
-                                       const at::Tensor& occupancy, c10::ArrayRef<double> lower,
+at::Tensor grid_raycast_first_hit_cuda(const at::Tensor& origins_in, const at::Tensor& ends_in,
+                                       const at::Tensor& occupancy_in, c10::ArrayRef<double> lower,
                                        c10::ArrayRef<double> voxel_size) {
+  const at::Tensor origins = dense(origins_in), ends = dense(ends_in),
+                   occupancy = dense(occupancy_in);
   const raycast::GridSpec g = raycast::check_first_hit_args(origins, ends, occupancy, lower,
                                                             voxel_size, c10::DeviceType::CUDA);
   const c10::cuda::CUDAGuard guard(origins.device());
@@ -52,10 +54,12 @@ at::Tensor grid_raycast_first_hit_cuda(const at::Tensor& origins, const at::Tens
   return depth;
 }
 
-at::Tensor grid_raycast_visibility_cuda(const at::Tensor& origins, const at::Tensor& points,
+at::Tensor grid_raycast_visibility_cuda(const at::Tensor& origins_in,
+                                        const at::Tensor& points_in,
                                         c10::ArrayRef<double> lower,
                                         c10::ArrayRef<double> voxel_size,
                                         c10::ArrayRef<int64_t> shape) {
+  const at::Tensor origins = dense(origins_in), points = dense(points_in);
   const raycast::GridSpec g = raycast::check_visibility_args(origins, points, lower, voxel_size,
                                                              shape, c10::DeviceType::CUDA);
   const c10::cuda::CUDAGuard guard(origins.device());

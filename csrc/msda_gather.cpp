@@ -141,8 +141,9 @@ void map_grad(const Geometry& g, const value_t* grad_out, const loc_t* loc, cons
 
 }  // namespace
 
-at::Tensor msda_gather_cpu(const at::Tensor& value, c10::IntArrayRef shapes, const at::Tensor& loc,
-                           const at::Tensor& weight) {
+at::Tensor msda_gather_cpu(const at::Tensor& value_in, c10::IntArrayRef shapes,
+                           const at::Tensor& loc_in, const at::Tensor& weight_in) {
+  const at::Tensor value = dense(value_in), loc = dense(loc_in), weight = dense(weight_in);
   const Geometry g = msda::check_inputs(kForward, value, shapes, loc, weight);
   check_device(value, kForward, "value", c10::DeviceType::CPU);
   at::Tensor out = at::empty({g.B, g.Q, g.heads, g.D}, value.options());
@@ -159,8 +160,10 @@ at::Tensor msda_gather_cpu(const at::Tensor& value, c10::IntArrayRef shapes, con
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> msda_gather_backward_cpu(
-    const at::Tensor& grad_out, const at::Tensor& value, c10::IntArrayRef shapes,
-    const at::Tensor& loc, const at::Tensor& weight, std::array<bool, 3> output_mask) {
+    const at::Tensor& grad_out_in, const at::Tensor& value_in, c10::IntArrayRef shapes,
+    const at::Tensor& loc_in, const at::Tensor& weight_in, std::array<bool, 3> output_mask) {
+  const at::Tensor grad_out = dense(grad_out_in), value = dense(value_in), loc = dense(loc_in),
+                   weight = dense(weight_in);
   const Geometry g = msda::check_inputs(kBackward, value, shapes, loc, weight);
   check_device(value, kBackward, "value", c10::DeviceType::CPU);
   msda::check_grad_out(kBackward, grad_out, value, loc);

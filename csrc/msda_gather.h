@@ -1,25 +1,26 @@
 // msda_gather: multi-scale deformable attention's sampling, every level and head in one op.
 //
 // Args:
-//   value  [B, N, heads, D]        float32 | float64 | bfloat16 | float16, contiguous: the L levels'
-//                                  maps, each row-major (rows x cols tokens), concatenated along N
+//   value  [B, N, heads, D]        float32 | float64 | bfloat16 | float16: the L levels' maps,
+//                                  each row-major (rows x cols tokens), concatenated along N
 //                                  (N = sum of rows_l * cols_l), each token holding `heads` rows
 //                                  of D channels.
 //   shapes [2 L]                   (rows_0, cols_0, rows_1, cols_1, ...), 1 <= L <= kMaxLevels,
 //                                  every entry >= 1.
-//   loc    [B, Q, heads, L, P, 2]  float32 | float64, contiguous, in pixels of level l:
+//   loc    [B, Q, heads, L, P, 2]  float32 | float64, in pixels of level l:
 //                                  loc[..., 0] = x along cols, loc[..., 1] = y along rows, pixel
 //                                  (i, j) centred at (j + 0.5, i + 0.5), zeros outside the level;
 //                                  a non-finite entry makes its sample contribute zero (and get
 //                                  zero gradient). Exactly deformable_gather's convention per level.
-//   weight [B, Q, heads, L, P]     loc's dtype, contiguous.
+//   weight [B, Q, heads, L, P]     loc's dtype.
+//   Any strides (common.h's dense): a non-contiguous input is read through a contiguous copy.
 // Returns:
 //   out    [B, Q, heads, D]        value's dtype, out[b, q, h] = sum over l, p of
 //                                  weight[b, q, h, l, p] * bilinear(level l of value[b, :, h],
 //                                  loc[b, q, h, l, p]), accumulated in float32 (float64 for a
 //                                  float64 value) and rounded once.
 //
-// Backward: grad_out [B, Q, heads, D] (value's dtype, contiguous) and output_mask [3] give
+// Backward: grad_out [B, Q, heads, D] (value's dtype, any strides) and output_mask [3] give
 //   grad_value  [B, N, heads, D]       value's dtype (accumulated in float32 / float64),
 //   grad_loc    [B, Q, heads, L, P, 2] loc's dtype,
 //   grad_weight [B, Q, heads, L, P]    loc's dtype;
@@ -159,21 +160,18 @@ inline Geometry check_inputs(const char* op, const at::Tensor& value, c10::IntAr
                              const at::Tensor& loc, const at::Tensor& weight) {
   check_dim(value, op, "value", 4);
   check_dtype(value, op, "value", {at::kFloat, at::kDouble, at::kBFloat16, at::kHalf});
-  check_contiguous(value, op, "value");
   check_dim(loc, op, "loc", 6);
   check_dtype(loc, op, "loc", {at::kFloat, at::kDouble});
   check_size(loc, op, "loc", 0, value.size(0));
   check_size(loc, op, "loc", 2, value.size(2));
   check_size(loc, op, "loc", 5, 2);
   check_same_device(loc, value, op, "loc", "value");
-  check_contiguous(loc, op, "loc");
   const Geometry g = make_geometry(op, value, shapes, loc);
   check_size(loc, op, "loc", 3, g.L);
   check_dim(weight, op, "weight", 5);
   check_same_dtype(weight, loc, op, "weight", "loc");
   for (int64_t d = 0; d < 5; ++d) check_size(weight, op, "weight", d, loc.size(d));
   check_same_device(weight, value, op, "weight", "value");
-  check_contiguous(weight, op, "weight");
   return g;
 }
 
@@ -186,7 +184,6 @@ inline void check_grad_out(const char* op, const at::Tensor& grad_out, const at:
   check_size(grad_out, op, "grad_out", 2, value.size(2));
   check_size(grad_out, op, "grad_out", 3, value.size(3));
   check_same_device(grad_out, value, op, "grad_out", "value");
-  check_contiguous(grad_out, op, "grad_out");
 }
 
 }  // namespace msda

@@ -306,8 +306,9 @@ Geometry checked(const char* op, const at::Tensor& value, c10::IntArrayRef shape
   return msda::check_inputs(op, value, shapes, loc, weight);
 }
 
-at::Tensor msda_gather_cuda(const at::Tensor& value, c10::IntArrayRef shapes,
-                            const at::Tensor& loc, const at::Tensor& weight) {
+at::Tensor msda_gather_cuda(const at::Tensor& value_in, c10::IntArrayRef shapes,
+                            const at::Tensor& loc_in, const at::Tensor& weight_in) {
+  const at::Tensor value = dense(value_in), loc = dense(loc_in), weight = dense(weight_in);
   const Geometry g = checked(kForward, value, shapes, loc, weight);
   const c10::cuda::CUDAGuard guard(value.device());
   cudaStream_t stream = at::cuda::getCurrentCUDAStream();
@@ -387,8 +388,10 @@ void backward(const Geometry& g, const at::Tensor& grad_out, const at::Tensor& v
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> msda_gather_backward_cuda(
-    const at::Tensor& grad_out, const at::Tensor& value, c10::IntArrayRef shapes,
-    const at::Tensor& loc, const at::Tensor& weight, std::array<bool, 3> output_mask) {
+    const at::Tensor& grad_out_in, const at::Tensor& value_in, c10::IntArrayRef shapes,
+    const at::Tensor& loc_in, const at::Tensor& weight_in, std::array<bool, 3> output_mask) {
+  const at::Tensor grad_out = dense(grad_out_in), value = dense(value_in), loc = dense(loc_in),
+                   weight = dense(weight_in);
   const Geometry g = checked(kBackward, value, shapes, loc, weight);
   msda::check_grad_out(kBackward, grad_out, value, loc);
   const c10::cuda::CUDAGuard guard(value.device());

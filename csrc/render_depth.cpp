@@ -34,7 +34,6 @@ void check_occ(const at::Tensor& occ, const char* op, c10::DeviceType device) {
   check_device(occ, op, "occ", device);
   check_dim(occ, op, "occ", 2);
   check_dtype(occ, op, "occ", {at::kFloat, at::kDouble});
-  check_contiguous(occ, op, "occ");
   UNO_CHECK_ARG(occ.size(1) > 0, op, "occ", "must have at least one sample per ray, got shape ",
                 occ.sizes());
 }
@@ -238,11 +237,12 @@ RenderMode check_render_depth_backward_args(const at::Tensor& grad, const at::Te
     check_size(grad, kBackwardOp, "grad", 1, occ.size(1));
   }
   check_size(grad, kBackwardOp, "grad", 0, occ.size(0));
-  check_contiguous(grad, kBackwardOp, "grad");
   return m;
 }
 
-at::Tensor render_depth_cpu(const at::Tensor& occ, double step, c10::string_view mode, double tau) {
+at::Tensor render_depth_cpu(const at::Tensor& occ_in, double step, c10::string_view mode,
+                            double tau) {
+  const at::Tensor occ = dense(occ_in);
   const RenderMode m = check_render_depth_args(occ, step, mode, tau, c10::DeviceType::CPU);
   const int64_t rays = occ.size(0), samples = occ.size(1);
   at::Tensor out = m == RenderMode::kFreeSpace ? at::empty_like(occ) : at::empty({rays}, occ.options());
@@ -265,8 +265,9 @@ at::Tensor render_depth_cpu(const at::Tensor& occ, double step, c10::string_view
   return out;
 }
 
-at::Tensor render_depth_backward_cpu(const at::Tensor& grad, const at::Tensor& occ, double step,
-                                     c10::string_view mode) {
+at::Tensor render_depth_backward_cpu(const at::Tensor& grad_in, const at::Tensor& occ_in,
+                                     double step, c10::string_view mode) {
+  const at::Tensor grad = dense(grad_in), occ = dense(occ_in);
   const RenderMode m =
       check_render_depth_backward_args(grad, occ, step, mode, c10::DeviceType::CPU);
   const int64_t rays = occ.size(0), samples = occ.size(1);

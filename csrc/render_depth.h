@@ -1,7 +1,7 @@
 // render_depth: reductions of occupancy probabilities along rays (the rendering baselines of UnO).
 //
 // render_depth(occ, step, mode, tau=0.5) -> Tensor
-//   occ   [R, S] float32 | float64, contiguous, S >= 1: occupancy probability of sample i of ray r;
+//   occ   [R, S] float32 | float64, any strides, S >= 1: occupancy probability of sample i of ray r;
 //         sample i lies at depth d_i = step * i (metres) from the ray's origin.
 //   step  finite, > 0: spacing of the samples along the ray (metres), a normal number of occ's
 //         dtype (the kernels' type) whose last depth step * (S - 1) is finite in it.
@@ -13,6 +13,7 @@
 //
 // render_depth_backward(grad, occ, step, mode) -> grad_occ [R, S]
 //   grad  [R] for "expected", [R, S] for "free_space", same dtype and device as occ.
+//   A non-contiguous occ or grad is read through a contiguous copy (common.h's dense).
 //   expected:   dE/do_i = T_i (d_i - A_i), A_i = d_{i+1} o_{i+1} + (1 - o_{i+1}) A_{i+1}, A_{S-1} = 0,
 //               so no division (exact for o = 1) and one reverse scan.
 //   free_space: each output's gradient goes (negated) to the index holding its running maximum,

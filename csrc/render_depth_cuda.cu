@@ -380,8 +380,9 @@ unsigned int blocks_for(int64_t rays, const char* op) {
   return static_cast<unsigned int>(blocks);
 }
 
-at::Tensor render_depth_cuda(const at::Tensor& occ, double step, c10::string_view mode,
+at::Tensor render_depth_cuda(const at::Tensor& occ_in, double step, c10::string_view mode,
                              double tau) {
+  const at::Tensor occ = dense(occ_in);
   const RenderMode m = check_render_depth_args(occ, step, mode, tau, c10::DeviceType::CUDA);
   const c10::cuda::CUDAGuard guard(occ.device());
   const int64_t rays = occ.size(0), samples = occ.size(1);
@@ -416,8 +417,9 @@ at::Tensor render_depth_cuda(const at::Tensor& occ, double step, c10::string_vie
   return out;
 }
 
-at::Tensor render_depth_backward_cuda(const at::Tensor& grad, const at::Tensor& occ, double step,
-                                      c10::string_view mode) {
+at::Tensor render_depth_backward_cuda(const at::Tensor& grad_in, const at::Tensor& occ_in,
+                                      double step, c10::string_view mode) {
+  const at::Tensor grad = dense(grad_in), occ = dense(occ_in);
   const RenderMode m =
       check_render_depth_backward_args(grad, occ, step, mode, c10::DeviceType::CUDA);
   const c10::cuda::CUDAGuard guard(occ.device());

@@ -182,11 +182,6 @@ bool check_args(const at::Tensor& origins, const at::Tensor& points, const at::T
   check_dtype(pos_mask, kOp, "pos_mask", {at::kBool});
   check_rays(neg_mask, origins, "neg_mask", 1, num_rays);
   check_dtype(neg_mask, kOp, "neg_mask", {at::kBool});
-  check_contiguous(origins, kOp, "origins");
-  check_contiguous(points, kOp, "points");
-  check_contiguous(times, kOp, "times");
-  check_contiguous(pos_mask, kOp, "pos_mask");
-  check_contiguous(neg_mask, kOp, "neg_mask");
   UNO_CHECK_ARG(n_pos >= 0, kOp, "n_pos", "must be >= 0, got ", n_pos);
   UNO_CHECK_ARG(n_neg >= 0, kOp, "n_neg", "must be >= 0, got ", n_neg);
   // Compared without forming the sum, which may overflow int64.
@@ -253,9 +248,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> empty_outputs(const at::Tensor& o
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> sample_ray_queries_cpu(
-    const at::Tensor& origins, const at::Tensor& points, const at::Tensor& times,
-    const at::Tensor& pos_mask, const at::Tensor& neg_mask, int64_t n_pos, int64_t n_neg,
+    const at::Tensor& origins_in, const at::Tensor& points_in, const at::Tensor& times_in,
+    const at::Tensor& pos_mask_in, const at::Tensor& neg_mask_in, int64_t n_pos, int64_t n_neg,
     double delta, int64_t seed, c10::string_view mode) {
+  const at::Tensor origins = dense(origins_in), points = dense(points_in), times = dense(times_in),
+                   pos_mask = dense(pos_mask_in), neg_mask = dense(neg_mask_in);
   const bool balanced = check_args(origins, points, times, pos_mask, neg_mask, n_pos, n_neg,
                                    delta, mode, c10::DeviceType::CPU);
   return AT_DISPATCH_FLOATING_TYPES(origins.scalar_type(), kOp, [&] {

@@ -12,6 +12,7 @@
 //                                    the largest value of the points' dtype
 //   seed                             key of the counter-based RNG (csrc/philox.h)
 //   mode  "balanced" | "unbalanced"
+//   Tensors of any strides (common.h's dense): a non-contiguous one is read through a copy.
 // Returns:
 //   queries   [N, 4] dtype of points  (x, y, z, t): a point on a segment, t = the ray's time
 //   labels    [N]    bool             true = occupied (the point lies on an R+ segment)

@@ -292,9 +292,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> sample_cuda(
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> sample_ray_queries_cuda(
-    const at::Tensor& origins, const at::Tensor& points, const at::Tensor& times,
-    const at::Tensor& pos_mask, const at::Tensor& neg_mask, int64_t n_pos, int64_t n_neg,
+    const at::Tensor& origins_in, const at::Tensor& points_in, const at::Tensor& times_in,
+    const at::Tensor& pos_mask_in, const at::Tensor& neg_mask_in, int64_t n_pos, int64_t n_neg,
     double delta, int64_t seed, c10::string_view mode) {
+  const at::Tensor origins = dense(origins_in), points = dense(points_in), times = dense(times_in),
+                   pos_mask = dense(pos_mask_in), neg_mask = dense(neg_mask_in);
   const bool balanced = check_args(origins, points, times, pos_mask, neg_mask, n_pos, n_neg,
                                    delta, mode, c10::DeviceType::CUDA);
   const c10::cuda::CUDAGuard guard(origins.device());

@@ -39,7 +39,6 @@ VoxelGrid voxelize_scatter_check(const at::Tensor& coords, const at::Tensor& fea
   check_dim(coords, kOp, "coords", 2);
   check_size(coords, kOp, "coords", 1, dims);
   check_dtype(coords, kOp, "coords", {at::kFloat, at::kDouble});
-  check_contiguous(coords, kOp, "coords");
   const int64_t n = coords.size(0);
 
   check_same_device(feats, coords, kOp, "feats", "coords");
@@ -48,13 +47,11 @@ VoxelGrid voxelize_scatter_check(const at::Tensor& coords, const at::Tensor& fea
   UNO_CHECK_ARG(feats.size(1) > 0, kOp, "feats", "must have at least one channel, got shape ",
                 feats.sizes());
   check_feature_dtype(feats.scalar_type(), kOp, "feats");
-  check_contiguous(feats, kOp, "feats");
 
   check_same_device(batch, coords, kOp, "batch", "coords");
   check_dim(batch, kOp, "batch", 1);
   check_size(batch, kOp, "batch", 0, n);
   check_dtype(batch, kOp, "batch", {at::kLong});
-  check_contiguous(batch, kOp, "batch");
 
   check_feature_dtype(out_dtype, kOp, "out_dtype");
 
@@ -82,11 +79,9 @@ void voxelize_scatter_backward_check(const at::Tensor& grad_grid, const at::Tens
   UNO_CHECK_ARG(grad_grid.dim() == 4 || grad_grid.dim() == 5, kBackwardOp, "grad_grid",
                 "must have 4 or 5 dimensions [B, (nz,) ny, nx, C], got shape ", grad_grid.sizes());
   check_feature_dtype(grad_grid.scalar_type(), kBackwardOp, "grad_grid");
-  check_contiguous(grad_grid, kBackwardOp, "grad_grid");
   check_same_device(cell, grad_grid, kBackwardOp, "cell", "grad_grid");
   check_dim(cell, kBackwardOp, "cell", 1);
   check_dtype(cell, kBackwardOp, "cell", {at::kLong});
-  check_contiguous(cell, kBackwardOp, "cell");
   check_feature_dtype(feats_dtype, kBackwardOp, "feats_dtype");
 }
 
@@ -169,9 +164,10 @@ void sum_cells(const in_t* feats, int64_t channels, const int64_t* order, const 
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> voxelize_scatter_cpu(
-    const at::Tensor& coords, const at::Tensor& feats, const at::Tensor& batch,
+    const at::Tensor& coords_in, const at::Tensor& feats_in, const at::Tensor& batch_in,
     c10::ArrayRef<double> lower, c10::ArrayRef<double> voxel_size, c10::ArrayRef<int64_t> shape,
     int64_t batch_size, std::optional<at::ScalarType> out_dtype) {
+  const at::Tensor coords = dense(coords_in), feats = dense(feats_in), batch = dense(batch_in);
   const at::ScalarType out_type = out_dtype.value_or(feats.scalar_type());
   const VoxelGrid g = voxelize_scatter_check(coords, feats, batch, lower, voxel_size, shape,
                                              batch_size, out_type, c10::DeviceType::CPU);
@@ -200,8 +196,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> voxelize_scatter_cpu(
   return {grid, count, cell};
 }
 
-at::Tensor voxelize_scatter_backward_cpu(const at::Tensor& grad_grid, const at::Tensor& cell,
-                                         at::ScalarType feats_dtype) {
+at::Tensor voxelize_scatter_backward_cpu(const at::Tensor& grad_grid_in,
+                                         const at::Tensor& cell_in, at::ScalarType feats_dtype) {
+  const at::Tensor grad_grid = dense(grad_grid_in), cell = dense(cell_in);
   voxelize_scatter_backward_check(grad_grid, cell, feats_dtype, c10::DeviceType::CPU);
   const int64_t n = cell.size(0);
   const int64_t channels = grad_grid.size(-1);

@@ -9,6 +9,7 @@
 //   shape       D ints > 0              cells per axis (nx, ny[, nz])
 //   batch_size  B > 0
 //   out_dtype   grid dtype (default: feats' dtype)
+//   Tensors of any strides (common.h's dense): a non-contiguous one is read through a copy.
 // Returns:
 //   grid   [B, (nz,) ny, nx, C] out_dtype  sum of the features of the points in each cell,
 //          accumulated in float32 (float64 when feats are float64) whatever out_dtype is

@@ -210,9 +210,10 @@ void exclusive_scan(const int32_t* count, int64_t* seg_start, int64_t num_cells,
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> voxelize_scatter_cuda(
-    const at::Tensor& coords, const at::Tensor& feats, const at::Tensor& batch,
+    const at::Tensor& coords_in, const at::Tensor& feats_in, const at::Tensor& batch_in,
     c10::ArrayRef<double> lower, c10::ArrayRef<double> voxel_size, c10::ArrayRef<int64_t> shape,
     int64_t batch_size, std::optional<at::ScalarType> out_dtype) {
+  const at::Tensor coords = dense(coords_in), feats = dense(feats_in), batch = dense(batch_in);
   const at::ScalarType out_type = out_dtype.value_or(feats.scalar_type());
   const VoxelGrid g = voxelize_scatter_check(coords, feats, batch, lower, voxel_size, shape,
                                              batch_size, out_type, c10::DeviceType::CUDA);
@@ -290,8 +291,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> voxelize_scatter_cuda(
   return {grid, count, cell};
 }
 
-at::Tensor voxelize_scatter_backward_cuda(const at::Tensor& grad_grid, const at::Tensor& cell,
-                                          at::ScalarType feats_dtype) {
+at::Tensor voxelize_scatter_backward_cuda(const at::Tensor& grad_grid_in,
+                                          const at::Tensor& cell_in, at::ScalarType feats_dtype) {
+  const at::Tensor grad_grid = dense(grad_grid_in), cell = dense(cell_in);
   voxelize_scatter_backward_check(grad_grid, cell, feats_dtype, c10::DeviceType::CUDA);
   const c10::cuda::CUDAGuard guard(grad_grid.device());
   cudaStream_t stream = at::cuda::getCurrentCUDAStream();

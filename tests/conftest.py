@@ -42,3 +42,40 @@ def _av2_sample() -> Path:
 AV2_SAMPLE = _av2_sample()
 needs_av2_sample = pytest.mark.skipif(not AV2_SAMPLE.is_dir(),
                                       reason=f"the Argoverse 2 sample is not at {AV2_SAMPLE}")
+
+
+def strided_views(t: torch.Tensor) -> dict:
+    """Non-contiguous tensors equal to ``t`` (same shape, dtype, device, values), by how they are
+    laid out: ``transposed`` (the dimensions stored in reverse order, as a permuted view or a
+    layout torch.compile picks), ``sliced`` (every other element of a buffer twice as long in the
+    last dimension) and ``offset`` (a slice of dimension 0 starting one row into its buffer, with
+    the rows padded). Layouts that ``t``'s shape cannot make non-contiguous are left out."""
+    views = {}
+    order = list(range(t.dim()))[::-1]
+    views["transposed"] = t.permute(order).contiguous().permute(order)
+    if t.dim() > 0:
+        wide = torch.zeros(*t.shape[:-1], 2 * t.shape[-1], dtype=t.dtype, device=t.device)
+        wide[..., ::2] = t
+        views["sliced"] = wide[..., ::2]
+        padded = torch.zeros(t.shape[0] + 1, *t.shape[1:-1], t.shape[-1] + 1, dtype=t.dtype,
+                             device=t.device) if t.dim() > 1 else None
+        if padded is not None:
+            padded[1:, ..., :-1] = t
+            views["offset"] = padded[1:, ..., :-1]
+    return {k: v for k, v in views.items() if not v.is_contiguous()}
+
+
+def assert_strides_do_not_matter(fn, inputs: dict, grad_out: torch.Tensor, name: str, layout: str):
+    """``out = fn(**inputs)`` and the gradients of every tensor input for the upstream ``grad_out``
+    are bitwise the same when ``inputs[name]`` is replaced by its ``strided_views`` ``layout``."""
+    def run(args):
+        leaves = {k: t.detach().requires_grad_() if torch.is_tensor(t) else t  # strides kept
+                  for k, t in args.items()}
+        out = fn(**leaves)
+        out.backward(grad_out)
+        return [out.detach()] + [t.grad for t in leaves.values() if torch.is_tensor(t)]
+
+    strided = {**inputs, name: strided_views(inputs[name])[layout]}
+    assert not strided[name].is_contiguous()
+    for got, expected in zip(run(strided), run(inputs), strict=True):
+        assert torch.equal(got, expected)

@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 
 import uno_ext
-from conftest import cuda_only
+from conftest import assert_strides_do_not_matter, cuda_only, strided_views
 from uno_ext import reference
 
 # (B, H, W, C, Q, K): a single pixel, small odd sizes, C not a multiple of any vector width,
@@ -229,9 +229,12 @@ def test_gradcheck_float64(device, gen, weighted):
     assert torch.autograd.gradcheck(fn, inputs)
 
 
+@pytest.mark.parametrize("layout", ["contiguous", "transposed", "sliced"])
 @pytest.mark.parametrize("weighted", [True, False])
-def test_opcheck(device, gen, weighted):
-    value, loc, weight = make_inputs(2, 4, 5, 8, 6, 3, weighted=weighted, device=device, gen=gen)
+def test_opcheck(device, gen, weighted, layout):
+    value, loc, weight = (t if t is None or layout == "contiguous" else strided_views(t)[layout]
+                          for t in make_inputs(2, 4, 5, 8, 6, 3, weighted=weighted, device=device,
+                                               gen=gen))
     for t in (value, loc, weight):
         if t is not None:
             t.requires_grad_()
@@ -379,22 +382,6 @@ def test_rejects_weight_shape_unlike_loc(gen):
     assert_each_raises("weight", value, loc, weight[:, :, :1].contiguous())
 
 
-def test_rejects_non_contiguous_value(gen):
-    value, loc, weight = make_inputs(gen=gen)
-    channels_first = value.permute(0, 3, 1, 2).contiguous().permute(0, 2, 3, 1)
-    assert_each_raises("value", channels_first, loc, weight)
-
-
-def test_rejects_non_contiguous_loc(gen):
-    value, loc, weight = make_inputs(gen=gen)
-    assert_each_raises("loc", value, loc.transpose(1, 2).contiguous().transpose(1, 2), weight)
-
-
-def test_rejects_non_contiguous_weight(gen):
-    value, loc, weight = make_inputs(gen=gen)
-    assert_each_raises("weight", value, loc, weight.transpose(1, 2).contiguous().transpose(1, 2))
-
-
 def test_rejects_empty_map(gen):
     value, loc, weight = make_inputs(H=0, gen=gen)
     assert_each_raises("value", value, loc, weight)
@@ -411,10 +398,36 @@ def test_backward_rejects_bad_grad_out(gen):
     value, loc, weight = make_inputs(gen=gen)
     grad_out = random_grad(value, loc, gen)
     backward = torch.ops.uno.deformable_gather_backward
-    for bad in (grad_out[:, :-1].contiguous(), grad_out.double(),
-                grad_out.transpose(1, 2).contiguous().transpose(1, 2)):
+    for bad in (grad_out[:, :-1].contiguous(), grad_out.double()):
         with pytest.raises(RuntimeError, match="'grad_out'"):
             backward(bad, value, loc, weight, [True, True, True])
+
+
+# Strided inputs: the kernels read a contiguous copy, so every layout gives the same bits.
+LAYOUTS = ["transposed", "sliced", "offset"]
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+@pytest.mark.parametrize("name", ["value", "loc", "weight"])
+@pytest.mark.parametrize("C", [8, 128])  # on CUDA: the input order, the cell order
+def test_a_strided_input_gives_the_contiguous_result_and_gradients(device, gen, layout, name, C):
+    value, loc, weight = make_inputs(C=C, device=device, gen=gen)
+    inputs = dict(value=value, loc=loc, weight=weight)
+    assert_strides_do_not_matter(uno_ext.deformable_gather, inputs, random_grad(value, loc, gen),
+                                 name, layout)
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+@pytest.mark.parametrize("weighted", [True, False])
+@pytest.mark.parametrize("C", [8, 128])
+def test_backward_of_strided_arguments_equals_the_contiguous_one(device, gen, layout, weighted, C):
+    value, loc, weight = make_inputs(C=C, weighted=weighted, device=device, gen=gen)
+    args = [random_grad(value, loc, gen), value, loc, weight]
+    strided = [None if t is None else strided_views(t)[layout] for t in args]
+    backward = torch.ops.uno.deformable_gather_backward
+    expected = backward(*args, [True, True, True])
+    for g, e in zip(backward(*strided, [True, True, True]), expected, strict=True):
+        assert g.is_contiguous() and torch.equal(g, e)
 
 
 # Devices: a tensor alone on another device (meta, which every machine has) is named by every

@@ -5,6 +5,7 @@ import re
 import pytest
 import torch
 
+import uno_ext
 from uno.model import ModelConfig, UnO, parameter_counts
 from uno.model import ops, summary
 
@@ -201,6 +202,39 @@ def test_eval_is_deterministic(gen):
     assert torch.equal(first, second)
     model.train()
     assert not torch.equal(model(points, points_batch, 2, queries), first)   # dropout is live in training
+
+
+@pytest.mark.slow  # about 90 s on 2 CPU cores with a cold inductor cache (C++ kernel builds), 10 s warm
+def test_compiled_model_matches_eager_forward_and_gradients(gen):
+    """torch.compile (inductor) of UnO, forward and backward, as ``run.compile=compiled`` trains it:
+    the backward graph hands the native ops saved tensors in inductor's own layouts (msda_gather's
+    value as strides (43008, 1, 10752, 1344) for [1, 1344, 4, 8], say), which they must read as
+    they are. float64 in training mode, the parameters moved off their initialisation: zero
+    attention offsets put every sample on a pixel centre, where the bilinear gradient jumps and
+    rounding alone could pick either side."""
+    model = small_model(gen).double().train()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn(p.shape, generator=gen, dtype=p.dtype) * 0.05)
+    points, points_batch, queries = random_inputs(model.cfg, 2, 2000, 150, gen)
+    points, queries = points.double(), queries.double()
+    upstream = torch.randn(queries.shape[:2], generator=gen, dtype=torch.float64)
+
+    def output_and_grads(net):
+        model.zero_grad(set_to_none=True)
+        with uno_ext.value_checks(False):
+            out = net(points, points_batch, 2, queries)
+        out.backward(upstream)
+        return out.detach(), {n: p.grad for n, p in model.named_parameters()}
+
+    compiled_out, compiled_grads = output_and_grads(torch.compile(model))
+    eager_out, eager_grads = output_and_grads(model)
+    # float64 throughout but for the float32 reference points and positional encodings of the
+    # attention, which inductor may round apart from eager by an ulp: differences near 1e-9.
+    torch.testing.assert_close(compiled_out, eager_out, rtol=1e-6, atol=1e-8)
+    for name, g in eager_grads.items():
+        error = (compiled_grads[name] - g).norm() / g.norm().clamp_min(1e-30)
+        assert error < 1e-6, (name, error.item())
 
 
 def test_decode_at_arbitrary_points(gen):

@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 
 import uno_ext
-from conftest import cuda_only
+from conftest import assert_strides_do_not_matter, cuda_only, strided_views
 from uno_ext import reference
 
 # (B, shapes, Q, heads, D, P): one-pixel levels, small odd sizes, D not a multiple of any vector
@@ -308,9 +308,11 @@ def test_gradcheck_float64(device, gen):
     assert torch.autograd.gradcheck(lambda v, l, w: uno_ext.msda_gather(v, shapes, l, w), inputs)
 
 
-def test_opcheck(device, gen):
+@pytest.mark.parametrize("layout", ["contiguous", "transposed", "sliced"])
+def test_opcheck(device, gen, layout):
     shapes = [(5, 7), (3, 4)]
-    value, loc, weight = make_inputs(device=device, gen=gen)
+    value, loc, weight = (t if layout == "contiguous" else strided_views(t)[layout]
+                          for t in make_inputs(device=device, gen=gen))
     flat = [5, 7, 3, 4]
     args = [t.requires_grad_() for t in (value, loc, weight)]
     torch.library.opcheck(torch.ops.uno.msda_gather.default, (args[0], flat, args[1], args[2]))
@@ -422,12 +424,6 @@ def test_rejects_value_of_wrong_rank(gen):
     assert_each_raises("value", value.flatten(2), SHAPES, loc, weight)
 
 
-def test_rejects_non_contiguous_value(gen):
-    value, loc, weight = make_inputs(gen=gen)
-    assert_each_raises("value", value.transpose(2, 3).contiguous().transpose(2, 3), SHAPES, loc,
-                       weight)
-
-
 @pytest.mark.parametrize("shapes", [[(5, 7), (3, 0)], [(5, 7), (0, 3)], [], [(1, 1)] * 9])
 def test_rejects_bad_shapes(gen, shapes):
     value, loc, weight = make_inputs(gen=gen)
@@ -473,22 +469,10 @@ def test_rejects_loc_without_two_coordinates(gen):
     assert_each_raises("loc", value, SHAPES, loc[..., :1].contiguous(), weight)
 
 
-def test_rejects_non_contiguous_loc(gen):
-    value, loc, weight = make_inputs(gen=gen)
-    assert_each_raises("loc", value, SHAPES, loc.transpose(1, 2).contiguous().transpose(1, 2),
-                       weight)
-
-
 def test_rejects_weight_dtype_or_shape_unlike_loc(gen):
     value, loc, weight = make_inputs(gen=gen)
     assert_each_raises("weight", value, SHAPES, loc, weight.double())
     assert_each_raises("weight", value, SHAPES, loc, weight[..., :1].contiguous())
-
-
-def test_rejects_non_contiguous_weight(gen):
-    value, loc, weight = make_inputs(gen=gen)
-    assert_each_raises("weight", value, SHAPES, loc,
-                       weight.transpose(1, 2).contiguous().transpose(1, 2))
 
 
 def test_backward_rejects_grad_out_of_wrong_shape(gen):
@@ -497,6 +481,33 @@ def test_backward_rejects_grad_out_of_wrong_shape(gen):
     with pytest.raises(ERRORS, match="'grad_out'"):
         torch.ops.uno.msda_gather_backward(grad_out[:, :1].contiguous(), value, [5, 7, 3, 4], loc,
                                            weight, [True, True, True])
+
+
+# Strided inputs: the kernels read a contiguous copy, so every layout gives the same bits.
+LAYOUTS = ["transposed", "sliced", "offset"]
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+@pytest.mark.parametrize("name", ["value", "loc", "weight"])
+def test_a_strided_input_gives_the_contiguous_result_and_gradients(device, gen, layout, name):
+    value, loc, weight = make_inputs(device=device, gen=gen)
+    inputs = dict(value=value, shapes=SHAPES, loc=loc, weight=weight)
+    assert_strides_do_not_matter(uno_ext.msda_gather, inputs, random_grad(value, loc, gen), name,
+                                 layout)
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_backward_of_strided_arguments_equals_the_contiguous_one(device, gen, layout):
+    value, loc, weight = make_inputs(device=device, gen=gen)
+    grad_out = random_grad(value, loc, gen)
+    args = [grad_out, value, loc, weight]
+    expected = torch.ops.uno.msda_gather_backward(args[0], args[1], [5, 7, 3, 4], args[2], args[3],
+                                                  [True, True, True])
+    strided = [strided_views(t)[layout] for t in args]
+    got = torch.ops.uno.msda_gather_backward(strided[0], strided[1], [5, 7, 3, 4], strided[2],
+                                             strided[3], [True, True, True])
+    for g, e in zip(got, expected, strict=True):
+        assert g.is_contiguous() and torch.equal(g, e)
 
 
 @cuda_only

@@ -10,7 +10,7 @@ import torch
 import uno_ext
 from uno_ext import reference
 
-from conftest import cuda_only
+from conftest import cuda_only, strided_views
 
 GRID_2D = dict(lower=[-3.0, -2.0], voxel_size=[0.5, 0.25], shape=[13, 9])
 GRID_3D = dict(lower=[-3.0, -2.0, -1.0], voxel_size=[0.5, 0.25, 0.5], shape=[13, 9, 5])
@@ -218,6 +218,38 @@ def test_opcheck(device, gen):
                           (grad_grid, cell, torch.float32))
 
 
+# Strided inputs: the kernels read a contiguous copy, so every layout gives the same bits.
+@pytest.mark.parametrize("name", ["coords", "feats", "batch"])
+@pytest.mark.parametrize("out_dtype", [None, torch.bfloat16])  # on CUDA: atomics, cell-sorted sums
+def test_a_strided_input_gives_the_contiguous_result_and_gradient(device, gen, name, out_dtype):
+    inputs = make_inputs(300, 8, GRID_3D, 2, gen=gen, device=device)
+    grad_grid = torch.randn(2, 5, 9, 13, 8, generator=gen).to(device)
+
+    def run(args):
+        feats = args["feats"].detach().requires_grad_()  # strides kept
+        grid, count, cell = uno_ext.voxelize_scatter(**{**args, "feats": feats}, out_dtype=out_dtype)
+        grid.backward(grad_grid.to(grid.dtype))
+        return [grid.detach(), count, cell, feats.grad]
+
+    expected = run(inputs)
+    views = strided_views(inputs[name])
+    assert views
+    for layout, view in views.items():
+        for got, want in zip(run({**inputs, name: view}), expected, strict=True):
+            assert torch.equal(got, want), layout
+
+
+def test_backward_of_strided_arguments_equals_the_contiguous_one(device, gen):
+    inputs = make_inputs(300, 8, GRID_3D, 2, gen=gen, device=device)
+    _, _, cell = torch.ops.uno.voxelize_scatter(*op_args(inputs))
+    grad_grid = torch.randn(2, 5, 9, 13, 8, generator=gen).to(device)
+    backward = torch.ops.uno.voxelize_scatter_backward
+    expected = backward(grad_grid, cell, torch.float32)
+    for layout in strided_views(cell):  # "sliced": the one layout of a 1-D tensor
+        got = backward(strided_views(grad_grid)[layout], strided_views(cell)[layout], torch.float32)
+        assert torch.equal(got, expected), layout
+
+
 def test_torch_compile_fullgraph(gen):
     inputs = make_inputs(500, 8, GRID_2D, 2, gen=gen)
 
@@ -281,11 +313,9 @@ def _bad_cases(device):
     return [
         case("coords", coords=lambda x: x.int()),                         # dtype
         case("coords", coords=lambda x: x[:, :1].contiguous()),           # shape: D != len(shape)
-        case("coords", coords=lambda x: x.t().contiguous().t()),          # non-contiguous
         case("feats", feats=lambda x: x.int()),
         case("feats", feats=lambda x: x[:-1]),                            # N mismatch
         case("feats", feats=lambda x: x[:, :0]),                          # no channels
-        case("feats", feats=lambda x: x.t().contiguous().t()),
         case("batch", batch=lambda x: x.int()),
         case("batch", batch=lambda x: x[:, None]),
         case("lower", lower=lambda v: [float("nan"), 0.0]),               # non-finite grid spec

@@ -69,11 +69,6 @@ def same_dtype(op: str, name: str, t: torch.Tensor, ref_name: str, ref: torch.Te
         fail(op, name, f"must have the dtype of '{ref_name}' ({ref.dtype}), got {t.dtype}")
 
 
-def contiguous(op: str, name: str, t: torch.Tensor) -> None:
-    if not t.is_contiguous():
-        fail(op, name, f"must be contiguous, got strides {t.stride()} for shape {tuple(t.shape)}")
-
-
 def real(op: str, name: str, x) -> float:
     """``x`` as a float: a Python, numpy or other ``numbers.Real`` number, as the raw ops take
     (a traced symbolic float passes as it is)."""

@@ -51,7 +51,6 @@ def check_inputs(op: str, value, flat: list, loc, weight) -> None:
     """Raises naming the argument when the inputs break the contract of :func:`msda_gather`."""
     levels = len(flat) // 2
     _checks.tensor(op, "value", value, dim=4, dtypes=_checks.FLOATS_AND_HALF)
-    _checks.contiguous(op, "value", value)
     tokens = sum(rows * cols for rows, cols in zip(flat[0::2], flat[1::2]))
     if value.shape[1] != tokens:
         _checks.fail(op, "value", f"must have N = sum of rows * cols over the levels ({tokens}) in "
@@ -60,12 +59,10 @@ def check_inputs(op: str, value, flat: list, loc, weight) -> None:
     _checks.tensor(op, "loc", loc, dim=6, dtypes=_checks.FLOATS,
                    sizes=(B, None, heads, levels, None, 2))
     _checks.same_device(op, "loc", loc, "value", value)
-    _checks.contiguous(op, "loc", loc)
     _checks.tensor(op, "weight", weight, dim=5)
     _checks.same_dtype(op, "weight", weight, "loc", loc)
     _checks.tensor(op, "weight", weight, sizes=loc.shape[:5])
     _checks.same_device(op, "weight", weight, "value", value)
-    _checks.contiguous(op, "weight", weight)
 
 
 def msda_gather(value: torch.Tensor, shapes: Shapes, loc: torch.Tensor,
@@ -73,8 +70,8 @@ def msda_gather(value: torch.Tensor, shapes: Shapes, loc: torch.Tensor,
     """Weighted bilinear samples of every level, summed over levels and points, per head.
 
     Args:
-        value: ``[B, N, heads, D]``, float32 / float64 / bfloat16 / float16, contiguous: the
-            levels' maps, each row-major (``rows_l * cols_l`` tokens), concatenated along N.
+        value: ``[B, N, heads, D]``, float32 / float64 / bfloat16 / float16: the levels' maps,
+            each row-major (``rows_l * cols_l`` tokens), concatenated along N.
         shapes: the levels' ``(rows, cols)`` as a sequence of pairs or an integer tensor
             ``[L, 2]`` (read on the host), 1 to 8 levels.
         loc: ``[B, Q, heads, L, P, 2]`` float32 / float64, in pixels of each level: ``[..., 0]``
@@ -82,6 +79,8 @@ def msda_gather(value: torch.Tensor, shapes: Shapes, loc: torch.Tensor,
             ``(j + 0.5, i + 0.5)``; a level is zero outside ``[0, cols) x [0, rows)``; non-finite
             locations contribute zero and get zero gradient.
         weight: ``[B, Q, heads, L, P]`` in loc's dtype (the attention weights).
+
+        Any strides: the kernels read a non-contiguous tensor through a contiguous copy.
 
     Returns:
         ``[B, Q, heads, D]`` in value's dtype: ``out[b, q, h] = sum_{l, p} weight[b, q, h, l, p]
@@ -121,10 +120,8 @@ def _setup_context(ctx, inputs, output):
 def _backward(ctx, grad):
     value, loc, weight = ctx.saved_tensors
     want_value, _, want_loc, want_weight = ctx.needs_input_grad
-    # Saved tensors are contiguous in eager mode, but a compiled graph may lay them out otherwise.
     grad_value, grad_loc, grad_weight = torch.ops.uno.msda_gather_backward(
-        grad.contiguous(), value.contiguous(), ctx.shapes, loc.contiguous(), weight.contiguous(),
-        [want_value, want_loc, want_weight])
+        grad, value, ctx.shapes, loc, weight, [want_value, want_loc, want_weight])
     return (grad_value if want_value else None, None, grad_loc if want_loc else None,
             grad_weight if want_weight else None)
 

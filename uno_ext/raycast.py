@@ -20,18 +20,15 @@ UNKNOWN, FREE, OCCUPIED = 0, 1, 2  # visibility codes, ordered so that rays comb
 
 def _check_rays(op: str, origins, ends, ends_name: str) -> None:
     _checks.tensor(op, "origins", origins, dim=2, dtypes=_checks.FLOATS, sizes=(None, 3))
-    _checks.contiguous(op, "origins", origins)
     _checks.tensor(op, ends_name, ends, dim=2, sizes=(origins.shape[0], 3))
     _checks.same_dtype(op, ends_name, ends, "origins", origins)
     _checks.same_device(op, ends_name, ends, "origins", origins)
-    _checks.contiguous(op, ends_name, ends)
 
 
 def _check_first_hit(origins, ends, occupancy, lower, voxel_size) -> None:
     _check_rays(FIRST_HIT, origins, ends, "ends")
     _checks.tensor(FIRST_HIT, "occupancy", occupancy, dim=3, dtypes=(torch.bool,))
     _checks.same_device(FIRST_HIT, "occupancy", occupancy, "origins", origins)
-    _checks.contiguous(FIRST_HIT, "occupancy", occupancy)
     _checks.float_list(FIRST_HIT, "lower", lower, 3)
     _checks.float_list(FIRST_HIT, "voxel_size", voxel_size, 3, positive=True)
 

@@ -22,7 +22,6 @@ def _check_mode(op: str, mode) -> None:
 
 def _check_occ(op: str, occ) -> None:
     _checks.tensor(op, "occ", occ, dim=2, dtypes=_checks.FLOATS)
-    _checks.contiguous(op, "occ", occ)
     if occ.shape[1] == 0:
         _checks.fail(op, "occ", f"must have at least one sample per ray, got shape {tuple(occ.shape)}")
 
@@ -75,15 +74,14 @@ def _check_backward_args(grad, occ, step: float, mode: str) -> None:
     _checks.tensor(_BACKWARD_OP, "grad", grad, dim=len(sizes), sizes=sizes)
     _checks.same_device(_BACKWARD_OP, "grad", grad, "occ", occ)
     _checks.same_dtype(_BACKWARD_OP, "grad", grad, "occ", occ)
-    _checks.contiguous(_BACKWARD_OP, "grad", grad)
 
 
 def render_depth(occ: torch.Tensor, step: float, mode: str, tau: float = 0.5) -> torch.Tensor:
     """Renders occupancy probabilities along rays.
 
     Args:
-        occ: ``[R, S]`` float32 or float64 probabilities, contiguous, ``S >= 1``; sample ``i`` lies
-            at depth ``d_i = step * i``.
+        occ: ``[R, S]`` float32 or float64 probabilities, any strides, ``S >= 1``; sample ``i``
+            lies at depth ``d_i = step * i``.
         step: sample spacing in metres, finite and positive: a normal number of occ's dtype
             (float32: in [1.2e-38, 3.4e38]) with the last depth ``step * (S - 1)`` finite in it.
         mode: ``"threshold"``: ``[R]`` depth (m) of the first sample with ``occ > tau``, or
@@ -101,13 +99,14 @@ def render_depth(occ: torch.Tensor, step: float, mode: str, tau: float = 0.5) ->
 @torch.library.register_fake("uno::render_depth")
 def _render_depth_fake(occ, step, mode, tau=0.5):
     _check_args(occ, step, mode, tau)
-    return torch.empty_like(occ) if mode == "free_space" else occ.new_empty(occ.shape[:1])
+    # new_empty, not empty_like: the kernels' outputs are contiguous whatever occ's strides.
+    return occ.new_empty(occ.shape if mode == "free_space" else occ.shape[:1])
 
 
 @torch.library.register_fake("uno::render_depth_backward")
 def _render_depth_backward_fake(grad, occ, step, mode):
     _check_backward_args(grad, occ, step, mode)
-    return torch.empty_like(occ)
+    return occ.new_empty(occ.shape)
 
 
 def _setup_context(ctx, inputs, output):
@@ -121,9 +120,7 @@ def _setup_context(ctx, inputs, output):
 
 def _backward(ctx, grad):
     (occ,) = ctx.saved_tensors
-    # occ.contiguous(): a compiled graph may lay the saved tensor out otherwise.
-    grad_occ = torch.ops.uno.render_depth_backward(grad.contiguous(), occ.contiguous(), ctx.step,
-                                                   ctx.mode)
+    grad_occ = torch.ops.uno.render_depth_backward(grad, occ, ctx.step, ctx.mode)
     return grad_occ, None, None, None
 
 

@@ -28,9 +28,6 @@ def check_args(origins, points, times, pos_mask, neg_mask, n_pos, n_neg, delta, 
     _checks.same_dtype(OP, "times", times, "origins", origins)
     _checks.tensor(OP, "pos_mask", pos_mask, dtypes=(torch.bool,))
     _checks.tensor(OP, "neg_mask", neg_mask, dtypes=(torch.bool,))
-    for name, t in (("origins", origins), ("points", points), ("times", times),
-                    ("pos_mask", pos_mask), ("neg_mask", neg_mask)):
-        _checks.contiguous(OP, name, t)
     for name, n in (("n_pos", n_pos), ("n_neg", n_neg)):
         if _checks.integer(OP, name, n) < 0:
             _checks.fail(OP, name, f"must be >= 0, got {n}")

@@ -39,8 +39,6 @@ def _check_args(coords, feats, batch, lower, voxel_size, shape, batch_size, out_
     _checks.tensor(OP, "batch", batch)
     _checks.same_device(OP, "batch", batch, "coords", coords)
     _checks.tensor(OP, "batch", batch, dim=1, dtypes=(torch.int64,), sizes=(n,))
-    for name, t in (("coords", coords), ("feats", feats), ("batch", batch)):
-        _checks.contiguous(OP, name, t)
     if batch_size * feats.shape[1] * math.prod(shape) >= 2 ** 62:
         _checks.fail(OP, "shape", f"gives a grid too large to index, got {list(shape)} with "
                      f"batch_size {batch_size} and {feats.shape[1]} channels")
@@ -104,11 +102,9 @@ def _voxelize_scatter_backward_fake(grad_grid, cell, feats_dtype):
     if grad_grid.dim() not in (4, 5):
         _checks.fail(BACKWARD_OP, "grad_grid", "must have 4 or 5 dimensions [B, (nz,) ny, nx, C], "
                      f"got shape {tuple(grad_grid.shape)}")
-    _checks.contiguous(BACKWARD_OP, "grad_grid", grad_grid)
     _checks.tensor(BACKWARD_OP, "cell", cell)
     _checks.same_device(BACKWARD_OP, "cell", cell, "grad_grid", grad_grid)
     _checks.tensor(BACKWARD_OP, "cell", cell, dim=1, dtypes=(torch.int64,))
-    _checks.contiguous(BACKWARD_OP, "cell", cell)
     if feats_dtype not in _checks.FLOATS_AND_HALF:
         _checks.fail(BACKWARD_OP, "feats_dtype",
                      f"must be float32, float64, bfloat16 or float16, got {feats_dtype}")
@@ -124,8 +120,7 @@ def _backward(ctx, grad_grid, grad_count, grad_cell):
     (cell,) = ctx.saved_tensors
     grad_feats = None
     if ctx.needs_input_grad[1]:
-        grad_feats = torch.ops.uno.voxelize_scatter_backward(grad_grid.contiguous(), cell.contiguous(),
-                                                             ctx.feats_dtype)
+        grad_feats = torch.ops.uno.voxelize_scatter_backward(grad_grid, cell, ctx.feats_dtype)
     # Cells are piecewise constant in coords: no gradient to them (or to anything but feats).
     return None, grad_feats, None, None, None, None, None, None
 

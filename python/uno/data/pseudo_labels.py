@@ -30,9 +30,8 @@ def pseudo_labels(batch_or_sample: Dict, n_pos: int, n_neg: int, delta: float = 
     sample b uses seed ``seed + b``. One window dict gives B = 1."""
     queries, labels = [], []
     for b, (origin, point, time, pos, neg) in enumerate(_samples(batch_or_sample)):
-        q, lab, _ = uno_ext.sample_ray_queries(origin.contiguous(), point.contiguous(),
-                                               time.contiguous(), pos.contiguous(), neg.contiguous(),
-                                               n_pos, n_neg, delta, seed + b, mode)
+        q, lab, _ = uno_ext.sample_ray_queries(origin, point, time, pos, neg, n_pos, n_neg, delta,
+                                               seed + b, mode)
         queries.append(q)
         labels.append(lab)
     return torch.stack(queries), torch.stack(labels)

@@ -158,7 +158,7 @@ class RayTracing:
 
     def occupancy_grid(self, points: torch.Tensor) -> torch.Tensor:
         """bool [nz, ny, nx] of the points [P, >= 3] (m)."""
-        xyz = points[:, :3].float().contiguous()
+        xyz = points[:, :3].float()
         ones = torch.ones(xyz.shape[0], 1, dtype=xyz.dtype, device=xyz.device)
         batch = torch.zeros(xyz.shape[0], dtype=torch.int64, device=xyz.device)
         grid, _, _ = uno_ext.voxelize_scatter(xyz, ones, batch, self.lower, self.voxel, self.shape, 1)
@@ -168,7 +168,7 @@ class RayTracing:
     def __call__(self, sample: Dict, rays: Dict[str, torch.Tensor]) -> torch.Tensor:
         device = rays["origins"].device
         occupancy = self.occupancy_grid(sample["points"].to(device))
-        origins = rays["origins"].float().contiguous()
-        ends = (origins + rays["directions"].float() * self.max_depth).contiguous()
+        origins = rays["origins"].float()
+        ends = origins + rays["directions"].float() * self.max_depth
         depth = uno_ext.grid_raycast(origins, ends, self.lower, self.voxel, mode="first_hit", occupancy=occupancy)
         return torch.where(torch.isfinite(depth), depth, torch.full_like(depth, self.max_depth))

@@ -88,8 +88,7 @@ def visibility_codes(origins: torch.Tensor, points: torch.Tensor, grid: EvalGrid
                      device: torch.device) -> torch.Tensor:
     """[nz, ny, nx] uint8 codes on ``device``: OCCUPIED where a return lies, else FREE where a ray
     passes through (from its own origin to its return), else UNKNOWN."""
-    return uno_ext.grid_raycast_visibility(origins.to(device).contiguous(),
-                                           points.to(device).contiguous(), list(grid.lower),
+    return uno_ext.grid_raycast_visibility(origins.to(device), points.to(device), list(grid.lower),
                                            [grid.voxel] * 3, list(grid.shape))
 
 

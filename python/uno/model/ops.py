@@ -18,7 +18,7 @@ def scatter_to_bev(xy: torch.Tensor, feats: torch.Tensor, batch: torch.Tensor, b
     """
     rows, cols = cfg.grid_shape
     grid, _, _ = uno_ext.voxelize_scatter(
-        xy.contiguous(), feats, batch, [cfg.x_range[0], cfg.y_range[0]], [cfg.voxel_size, cfg.voxel_size],
+        xy, feats, batch, [cfg.x_range[0], cfg.y_range[0]], [cfg.voxel_size, cfg.voxel_size],
         [cols, rows], batch_size)
     return grid
 
@@ -27,9 +27,7 @@ def gather(value: torch.Tensor, loc: torch.Tensor, weight: Optional[torch.Tensor
     """Bilinear samples of value [B, H, W, C] at loc [B, Q, K, 2] (pixel units, x = column, y = row,
     centres at i + 0.5, zeros outside; float32 or float64), weighted by weight [B, Q, K] (loc's dtype)
     and summed over K -> [B, Q, C] in value's dtype."""
-    # The op reads dense rows; .contiguous() is free for tensors that already are.
-    return uno_ext.deformable_gather(value.contiguous(), loc.contiguous(),
-                                     None if weight is None else weight.contiguous())
+    return uno_ext.deformable_gather(value, loc, weight)
 
 
 def sample_levels(value: torch.Tensor, shapes: Sequence[Tuple[int, int]], loc: torch.Tensor,
@@ -38,4 +36,4 @@ def sample_levels(value: torch.Tensor, shapes: Sequence[Tuple[int, int]], loc: t
     concatenated along N, ``shapes`` their (rows, cols)), loc [B, Q, heads, L, P, 2] in each level's
     pixels (x = column, y = row, centres at i + 0.5, zeros outside), weight [B, Q, heads, L, P] (loc's
     dtype) -> [B, Q, heads, D] in value's dtype, summed over levels and points."""
-    return uno_ext.msda_gather(value.contiguous(), shapes, loc.contiguous(), weight.contiguous())
+    return uno_ext.msda_gather(value, shapes, loc, weight)
