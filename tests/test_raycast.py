@@ -13,7 +13,7 @@ import torch
 import uno_ext
 from uno_ext import reference
 
-from conftest import cuda_only
+from conftest import cuda_only, strided_views
 
 DTYPES = [torch.float32, torch.float64]
 SIZES = [(1, (1, 1, 1)), (40, (9, 7, 5)), (300, (24, 16, 10))]  # (rays, (nx, ny, nz))
@@ -408,6 +408,19 @@ def test_opcheck(device, gen):
     torch.library.opcheck(torch.ops.uno.grid_raycast_visibility.default, visibility_args(x))
 
 
+@pytest.mark.parametrize("name", ["origins", "ends", "occupancy"])
+def test_a_strided_input_gives_the_contiguous_result(device, gen, name):
+    # The kernels read a contiguous copy, so every layout gives the same bits.
+    x = make_inputs(gen, 64, (9, 7, 5), device=device, snap=0.5)
+    first_hit = uno_ext.grid_raycast_first_hit(*first_hit_args(x))
+    codes = uno_ext.grid_raycast_visibility(*visibility_args(x))
+    for view in strided_views(x[name]).values():
+        strided = dict(x, **{name: view})
+        assert torch.equal(uno_ext.grid_raycast_first_hit(*first_hit_args(strided)), first_hit)
+        if name != "occupancy":
+            assert torch.equal(uno_ext.grid_raycast_visibility(*visibility_args(strided)), codes)
+
+
 def test_outputs_do_not_require_grad(gen):
     x = make_inputs(gen, 16)
     x["origins"].requires_grad_()
@@ -438,26 +451,17 @@ def _set(key, value):
     return lambda x: dict(x, **{key: value(x[key]) if callable(value) else value})
 
 
-def _transposed(t):
-    """Same shape and values, not contiguous."""
-    return t.transpose(0, -1).contiguous().transpose(0, -1)
-
-
 BAD_INPUTS = {  # case -> (op, change to valid inputs, argument the error must name)
     "origins_dtype": ("both", _set("origins", lambda t: t.half()), "origins"),
     "origins_int": ("both", _set("origins", lambda t: t.long()), "origins"),
     "origins_shape": ("both", _set("origins", lambda t: t[:, :2].contiguous()), "origins"),
     "origins_dim": ("both", _set("origins", lambda t: t[None]), "origins"),
-    "origins_not_contiguous": ("both", _set("origins", _transposed), "origins"),
     "ends_rows": ("first_hit", _set("ends", lambda t: t[1:].contiguous()), "ends"),
     "ends_dtype": ("first_hit", _set("ends", lambda t: t.float()), "ends"),
-    "ends_not_contiguous": ("first_hit", _set("ends", _transposed), "ends"),
     "points_shape": ("visibility", _set("ends", lambda t: t[:, :2].contiguous()), "points"),
     "points_dtype": ("visibility", _set("ends", lambda t: t.float()), "points"),
-    "points_not_contiguous": ("visibility", _set("ends", _transposed), "points"),
     "occupancy_dtype": ("first_hit", _set("occupancy", lambda t: t.to(torch.uint8)), "occupancy"),
     "occupancy_dim": ("first_hit", _set("occupancy", lambda t: t[0]), "occupancy"),
-    "occupancy_not_contiguous": ("first_hit", _set("occupancy", _transposed), "occupancy"),
     "lower_nan": ("both", _set("lower", [math.nan, 0.0, 0.0]), "lower"),
     "lower_inf": ("both", _set("lower", [0.0, -INF, 0.0]), "lower"),
     "lower_length": ("both", _set("lower", [0.0, 0.0]), "lower"),

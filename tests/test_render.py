@@ -6,7 +6,7 @@ import torch
 from torch._subclasses.fake_tensor import FakeTensorMode
 
 import uno_ext
-from conftest import cuda_only
+from conftest import assert_strides_do_not_matter, cuda_only, strided_views
 from uno_ext import reference
 
 DTYPES = [torch.float32, torch.float64]
@@ -154,9 +154,11 @@ def test_gradcheck(device, mode, size, gen):
     assert torch.autograd.gradcheck(lambda x: uno_ext.render_depth(x, STEP, mode), (occ,))
 
 
+@pytest.mark.parametrize("layout", ["contiguous", "transposed", "sliced"])
 @pytest.mark.parametrize("mode", MODES)
-def test_opcheck(device, mode, gen):
+def test_opcheck(device, mode, gen, layout):
     occ = render_inputs(5, 70, torch.float64, device, gen, distinct=True)
+    occ = occ if layout == "contiguous" else strided_views(occ)[layout]
     occ.requires_grad_(mode in GRAD_MODES)
     torch.library.opcheck(torch.ops.uno.render_depth.default, (occ, STEP, mode, 0.5))
 
@@ -167,6 +169,40 @@ def test_opcheck_backward(device, gen):
                        ("free_space", torch.randn(5, 70, generator=gen, dtype=torch.float64))]:
         torch.library.opcheck(torch.ops.uno.render_depth_backward.default,
                               (grad.to(device), occ, STEP, mode))
+
+
+# Strided inputs: the kernels read a contiguous copy, so every layout gives the same bits.
+LAYOUTS = ["transposed", "sliced", "offset"]
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+@pytest.mark.parametrize("mode", GRAD_MODES)
+def test_a_strided_occ_gives_the_contiguous_result_and_gradient(device, gen, mode, layout):
+    occ = render_inputs(7, 170, torch.float32, device, gen)  # 170: not a multiple of a vector
+    grad = upstream_grad(occ[:, 0] if mode == "expected" else occ, gen)
+    assert_strides_do_not_matter(uno_ext.render_depth, dict(occ=occ, step=STEP, mode=mode), grad,
+                                 "occ", layout)
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_threshold_of_a_strided_occ_is_the_contiguous_one(device, gen, layout):
+    occ = render_inputs(7, 170, torch.float32, device, gen)
+    expected = uno_ext.render_depth(occ, STEP, "threshold", 0.3)
+    assert torch.equal(uno_ext.render_depth(strided_views(occ)[layout], STEP, "threshold", 0.3),
+                       expected)
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+@pytest.mark.parametrize("mode", GRAD_MODES)
+def test_backward_of_strided_arguments_equals_the_contiguous_one(device, gen, mode, layout):
+    occ = render_inputs(7, 170, torch.float32, device, gen)
+    grad = upstream_grad(occ[:, 0] if mode == "expected" else occ, gen)
+    backward = torch.ops.uno.render_depth_backward
+    expected = backward(grad, occ, STEP, mode)
+    views = strided_views(grad)
+    strided_grad = views.get(layout, views["sliced"])  # a 1-D grad has one strided layout
+    got = backward(strided_grad, strided_views(occ)[layout], STEP, mode)
+    assert got.is_contiguous() and torch.equal(got, expected)
 
 
 def test_threshold_output_does_not_require_grad(device, gen):
@@ -218,10 +254,6 @@ def test_bad_occ_dtype(device, dtype):
 @pytest.mark.parametrize("shape", [(15,), (3, 5, 2)])
 def test_bad_occ_shape(device, shape):
     assert_both_raise("occ", torch.rand(shape, device=device))
-
-
-def test_non_contiguous_occ(device):
-    assert_both_raise("occ", torch.rand(5, 3, device=device).t())
 
 
 def test_occ_without_samples(device):

@@ -9,7 +9,7 @@ import torch
 from scipy import stats
 
 import uno_ext
-from conftest import cuda_only
+from conftest import cuda_only, strided_views
 from uno_ext import reference
 
 op = torch.ops.uno.sample_ray_queries
@@ -482,12 +482,6 @@ BAD_INPUTS = {
     "pos_mask [R - 1]": (_set("pos_mask", lambda a: a["pos_mask"][1:].contiguous()), "pos_mask"),
     "neg_mask [R + 1]": (_set("neg_mask", lambda a: torch.cat([a["neg_mask"], a["neg_mask"][:1]])),
                          "neg_mask"),
-    "origins non-contiguous": (_set("origins", lambda a: a["origins"].t().contiguous().t()),
-                               "origins"),
-    "points non-contiguous": (_set("points", lambda a: a["points"].t().contiguous().t()), "points"),
-    "times non-contiguous": (_set("times", lambda a: a["times"].repeat(2)[::2]), "times"),
-    "pos_mask non-contiguous": (_set("pos_mask", lambda a: a["pos_mask"].repeat(2)[::2]),
-                                "pos_mask"),
     "delta nan": (_set("delta", float("nan")), "delta"),
     "delta inf": (_set("delta", float("inf")), "delta"),
     "delta zero": (_set("delta", 0.0), "delta"),
@@ -514,6 +508,19 @@ def test_bad_input_names_the_argument(device, gen, case):
     for fn in (op, uno_ext.sample_ray_queries):
         with pytest.raises((RuntimeError, ValueError, TypeError), match=f"'{name}'"):
             fn(**args)
+
+
+@pytest.mark.parametrize("mode", ["balanced", "unbalanced"])
+@pytest.mark.parametrize("name", ARG_NAMES[:5])
+def test_a_strided_input_gives_the_contiguous_queries(device, gen, mode, name):
+    # The kernels read a contiguous copy, so every layout gives the same bits.
+    args = make_inputs(64, 30, 50, gen=gen, device=device, mode=mode)
+    expected = op(**args)
+    views = strided_views(args[name])
+    assert views
+    for view in views.values():
+        assert_same(op(**{**args, name: view}), expected)
+        assert_same(uno_ext.sample_ray_queries(**{**args, name: view}), expected)
 
 
 @cuda_only

@@ -75,10 +75,9 @@ class RunSection:
     precision: str = "auto"  # auto (bf16 autocast on CUDA, fp32 on CPU) | bf16 | fp32
     device: str = "auto"  # auto | cpu | cuda
     progress: bool = True  # tqdm bar on rank 0
-    # The network: eager (default) | compiled (torch.compile) | auto (compiled on CUDA). Compiling UnO fails
-    # (the paper preset on the H200, the small one on the CPU, 2026-12-16): the backward graph hands
-    # msda_gather_backward a saved tensor in inductor's own layout and the op's fake kernel rejects it
-    # as non-contiguous; eager stays the default until the backward ops accept strided inputs.
+    # The network: eager (default) | compiled (torch.compile) | auto (compiled on CUDA). Compiled UnO
+    # trains (the native ops take inductor's layouts of saved tensors, strided or not); eager stays the
+    # default until a GPU timing shows compile pays for its build time.
     compile: str = "eager"
     profile_steps: list = field(default_factory=list)  # [first, stop): torch.profiler -> profile.txt
 
