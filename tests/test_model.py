@@ -204,11 +204,11 @@ def test_eval_is_deterministic(gen):
     assert not torch.equal(model(points, points_batch, 2, queries), first)   # dropout is live in training
 
 
-@pytest.mark.slow  # about 90 s on 2 CPU cores with a cold inductor cache (C++ kernel builds), 10 s warm
+@pytest.mark.slow  # 100 s on 2 CPU cores with a cold inductor cache (110 C++ kernel builds), 10 s warm
 def test_compiled_model_matches_eager_forward_and_gradients(gen):
     """torch.compile (inductor) of UnO, forward and backward, as ``run.compile=compiled`` trains it:
     the backward graph hands the native ops saved tensors in inductor's own layouts (msda_gather's
-    value as strides (43008, 1, 10752, 1344) for [1, 1344, 4, 8], say), which they must read as
+    value here with strides (43008, 1, 10752, 1344) for [2, 1344, 4, 8]), which they must read as
     they are. float64 in training mode, the parameters moved off their initialisation: zero
     attention offsets put every sample on a pixel centre, where the bilinear gradient jumps and
     rounding alone could pick either side."""
