@@ -249,8 +249,9 @@ def test_results_next_walks_the_plan_in_order(tmp_path, monkeypatch):
 
     monkeypatch.setattr(bev_results, "run_stage", fake_stage)
     bev_results.main(["next", "--out", str(tmp_path)])
-    assert ran == [("pretrain", "uno"), ("pretrain", "unbalanced")]  # fsr cannot pause: the next call
+    # Every world model trains with the trainer (resumable), so one call walks on until a stage stays
+    # unfinished: here the fake finetune stage, which writes no evaluation.
+    assert ran == [("pretrain", "uno"), ("pretrain", "unbalanced"), ("pretrain", "fsr"), ("pretrain", "dr"),
+                   ("finetune", "uno")]
     bev_results.main(["next", "--out", str(tmp_path)])
-    assert ran[2:] == [("pretrain", "fsr")]
-    bev_results.main(["next", "--out", str(tmp_path)])
-    assert ran[3:] == [("pretrain", "dr"), ("finetune", "uno")]  # the finetune stage did not finish
+    assert ran[5:] == [("finetune", "uno")]  # done stages are skipped; the unfinished one runs again

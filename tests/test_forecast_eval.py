@@ -58,8 +58,8 @@ def test_uno_eval_writes_paper_shaped_tables(checkpoint, tmp_path, capsys):
     assert md.count("paired 95% bootstrap interval over 1 windows") == 2
     assert "L1 (m) by range, motion and region (breakdown)" in md
     assert "Split evaluated" in capsys.readouterr().out
-    for name in ("unbalanced_uno/checkpoint.pt", "free_space_rendering.pt", "depth_rendering.pt",
-                 "renderer_uno.pt"):
+    for name in ("unbalanced_uno/checkpoint.pt", "free_space_rendering/checkpoint.pt",
+                 "depth_rendering/checkpoint.pt", "renderer_uno.pt"):
         assert (tmp_path / name).exists(), name
 
 

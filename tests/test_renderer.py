@@ -8,7 +8,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from uno.data import rays as data_rays
 from uno.eval import baselines, ray_training
+from uno.model import renderer
 from uno.model.renderer import (RendererConfig, RenderHead, in_roi, logits_along_rays, ray_queries,
                                 render_rays)
 
@@ -99,7 +101,7 @@ def test_only_samples_inside_the_roi_are_decoded():
 def test_chunked_rendering_matches_one_chunk(gen):
     world = WallWorld()
     head = RenderHead(RendererConfig.preset("small", chunk_rays=7)).eval()
-    rays = ray_training.future_rays(wall_window(gen, n_rays=40), "cpu")
+    rays = data_rays.future_rays(wall_window(gen, n_rays=40), "cpu")
     chunked = render_rays(world, head, None, rays["origins"], rays["directions"], rays["times"])
     head.cfg.chunk_rays = 1000
     whole = render_rays(world, head, None, rays["origins"], rays["directions"], rays["times"])
@@ -110,12 +112,12 @@ def test_chunked_rendering_matches_one_chunk(gen):
 
 def test_future_rays_and_per_sweep_picks(gen):
     sample = wall_window(gen, n_rays=60)
-    rays = ray_training.future_rays(sample, "cpu")
+    rays = data_rays.future_rays(sample, "cpu")
     assert (rays["sweep"] >= 1).all() and rays["sweep"].shape[0] == 50
     torch.testing.assert_close(rays["directions"].norm(dim=1), torch.ones(50))
     end = rays["origins"] + rays["directions"] * rays["depth"][:, None]
     torch.testing.assert_close(end[:, 0], torch.full((50,), WALL_X))
-    pick = ray_training.pick_per_sweep(rays["sweep"], 4, np.random.default_rng(0))
+    pick = data_rays.pick_per_sweep(rays["sweep"], 4, np.random.default_rng(0))
     counts = torch.bincount(rays["sweep"][pick])
     assert counts[1:].tolist() == [4] * 5 and len(set(pick.tolist())) == 20
 
@@ -131,7 +133,7 @@ def test_renderer_learns_depth_from_occupancy(gen):
     fit = ray_training.fit_renderer(world, head, windows, "cpu", steps=80, progress=False)
     losses = fit["losses"]
     assert not world.scale.requires_grad  # the world model stays frozen
-    rays = ray_training.future_rays(wall_window(gen), "cpu")
+    rays = data_rays.future_rays(wall_window(gen), "cpu")
     pred = baselines.LearnedRendering(world, head)({"points": torch.zeros(1, 4)}, rays)
     mean_l1 = float((rays["depth"] - rays["depth"].mean()).abs().mean())
     assert float((pred - rays["depth"]).abs().mean()) < 0.4 * mean_l1, (losses[:3], losses[-3:])
@@ -140,7 +142,7 @@ def test_renderer_learns_depth_from_occupancy(gen):
 def test_threshold_and_expected_rendering_on_the_wall(gen):
     world = WallWorld()
     cfg = RendererConfig.preset("small")
-    rays = ray_training.future_rays(wall_window(gen, n_rays=30), "cpu")
+    rays = data_rays.future_rays(wall_window(gen, n_rays=30), "cpu")
     sample = {"points": torch.zeros(1, 4)}
     # Occupancy jumps from sigmoid(-8) to sigmoid(8) at the wall: the first sample past it is the hit.
     expected = torch.ceil(rays["depth"] / cfg.step - 1e-4) * cfg.step
@@ -156,26 +158,26 @@ def test_ray_objectives_hand_checked():
     logits = torch.full((1, 8), -30.0)
     logits[0, 3] = 30.0  # occupied at sample 3, 0.3 m
     inside = torch.ones(1, 8, dtype=torch.bool)
-    loss = ray_training.ray_objective("depth_rendering", logits, inside, torch.tensor([0.5]), cfg)
+    loss = renderer.ray_objective("depth_rendering", logits, inside, torch.tensor([0.5]), cfg)
     assert float(loss) == pytest.approx(0.2, abs=1e-6)
     occ = torch.sigmoid(logits)
     free = 1 - torch.cummax(occ, dim=1).values
     visible = torch.tensor([[1.0, 1, 1, 1, 1, 0, 0, 0]])  # samples at 0, ..., 0.4 m lie before a 0.45 m return
-    loss = ray_training.ray_objective("free_space_rendering", logits, inside, torch.tensor([0.45]), cfg)
+    loss = renderer.ray_objective("free_space_rendering", logits, inside, torch.tensor([0.45]), cfg)
     assert float(loss) == pytest.approx(float(F.binary_cross_entropy(free.clamp(1e-6, 1 - 1e-6), visible)))
     assert float(loss) > 1.0  # samples 3 and 4 are called occupied but are visible
     with pytest.raises(ValueError, match="'kind'"):
-        ray_training.ray_objective("nerf", logits, inside, torch.tensor([0.45]), cfg)
+        renderer.ray_objective("nerf", logits, inside, torch.tensor([0.45]), cfg)
 
 
 def test_ray_objective_gradient_reaches_the_world_model(gen):
     world = WallWorld()
     cfg = RendererConfig.preset("small")
-    rays = ray_training.future_rays(wall_window(gen, n_rays=12), "cpu")
-    for kind in ray_training.RAY_OBJECTIVES:
+    rays = data_rays.future_rays(wall_window(gen, n_rays=12), "cpu")
+    for kind in renderer.RAY_OBJECTIVES:
         world.zero_grad()
         logits, inside = logits_along_rays(world, None, rays["origins"], rays["directions"], rays["times"], cfg)
-        ray_training.ray_objective(kind, logits, inside, rays["depth"] + 1.0, cfg).backward()
+        renderer.ray_objective(kind, logits, inside, rays["depth"] + 1.0, cfg).backward()
         assert world.scale.grad is not None and math.isfinite(float(world.scale.grad))
         assert float(world.scale.grad) != 0.0, kind
 
@@ -236,18 +238,18 @@ def test_training_rays_are_drawn_per_horizon(gen):
 
 
 def test_select_horizons_nearest_sweep_within_half_a_period(gen):
-    rays = ray_training.future_rays(wall_window(gen), "cpu")
-    assert ray_training.select_horizons(rays, (0.6, 3.0), 0.1, "w") == {"0.6s": 1, "3.0s": 5}
+    rays = data_rays.future_rays(wall_window(gen), "cpu")
+    assert data_rays.select_horizons(rays, (0.6, 3.0), 0.1, "w") == {"0.6s": 1, "3.0s": 5}
     # Sweeps start at 0.6 s spacing: 0.64 s is within 0.05 s of the first, 0.9 s of none.
-    assert ray_training.select_horizons(rays, (0.64,), 0.1, "w") == {"0.6s": 1}
+    assert data_rays.select_horizons(rays, (0.64,), 0.1, "w") == {"0.6s": 1}
     with pytest.raises(ValueError, match="window 7: no future sweep within half a sweep period .* of horizon 0.9 s"):
-        ray_training.select_horizons(rays, (0.9,), 0.1, "window 7")
+        data_rays.select_horizons(rays, (0.9,), 0.1, "window 7")
 
 
 def test_oracle_reads_the_first_occupied_sample(gen):
     """The oracle marches the exact occupancy block by block; it equals querying every sample at once."""
     cfg = RendererConfig.preset("small")
-    rays = ray_training.future_rays(wall_window(gen, n_rays=30), "cpu")
+    rays = data_rays.future_rays(wall_window(gen, n_rays=30), "cpu")
     rays["directions"][0] = torch.tensor([-1.0, 0.0, 0.0])  # away from the wall: never hits
 
     def wall(index, q):
@@ -266,7 +268,7 @@ def test_uno_readouts_decode_once_for_every_row(gen):
     world = WallWorld()
     cfg = RendererConfig.preset("small", chunk_rays=8)
     head = RenderHead(cfg).eval()
-    rays = ray_training.future_rays(wall_window(gen, n_rays=30), "cpu")
+    rays = data_rays.future_rays(wall_window(gen, n_rays=30), "cpu")
     sample = {"points": torch.zeros(1, 4)}
     rows = baselines.UnOReadouts(world, head, (0.5, 0.9))(sample, rays)
     decodes = len(world.decoded)
@@ -294,7 +296,7 @@ def test_readouts_of_a_real_model_on_device(device, gen):
     cfg = RendererConfig.preset("small", chunk_rays=16)
     head = RenderHead(cfg).eval()
     sample = {"points": (torch.rand(2000, 4, generator=gen) - 0.5) * torch.tensor([40.0, 40.0, 4.0, 1.0])}
-    rays = ray_training.future_rays(wall_window(gen, n_rays=60), "cpu")
+    rays = data_rays.future_rays(wall_window(gen, n_rays=60), "cpu")
     cpu = baselines.UnOReadouts(model, head, (0.5,))(sample, rays)
     model.to(device)
     head.to(device)

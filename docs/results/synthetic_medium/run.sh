@@ -5,9 +5,9 @@
 # repository root:  bash docs/results/synthetic_medium/run.sh STAGE [OUT]      (OUT default runs/synthetic_medium)
 # Stages, in order:
 #   AB  UnO and Unbalanced UnO trained side by side (uno train --config medium) -> OUT/ckpt/uno.pt, unbalanced.pt
-#   CD  Free-Space-Rendering and Depth-Rendering, same data and schedule (needs OUT/ckpt/uno.pt for the
-#       config), and beside them the 4D-Occ-style baseline (configs/4docc_medium.yaml, OCC4D_CONFIG names
-#       another) -> OUT/ckpt/free_space_rendering.pt, depth_rendering.pt, 4docc.pt
+#   CD  Free-Space-Rendering and Depth-Rendering (uno train loss.mode=free_space_rendering | depth_rendering),
+#       same data and schedule, and beside them the 4D-Occ-style baseline (configs/4docc_medium.yaml,
+#       OCC4D_CONFIG names another) -> OUT/ckpt/free_space_rendering.pt, depth_rendering.pt, 4docc.pt
 #   R   geometric 4D occupancy (uno eval-recall: recall at precision 0.7 per class) of the four world models
 #       and 4D-Occ where OUT/ckpt/4docc.pt exists -> OUT/recall/recall.{md,json}, recall_per_class.png;
 #       RECALL_ARGS adds uno eval-recall options
@@ -17,7 +17,8 @@
 # optimizer; 15.6 MB each), which `uno eval` reads: the tables can be re-scored from them anywhere.
 # Every stage first installs the package (CUDA build, or WHEEL=path a wheel built before) and renders the
 # synthetic logs once into the config's cache_dir. A training is stopped after LIMIT seconds (default 330);
-# its last checkpoint (every 250 steps) is exported all the same, and stages.txt records the step reached.
+# its last checkpoint (every 250 steps) is exported all the same, and stages.txt records the step reached;
+# the same stage run again on the same OUT goes on from there (uno train --resume).
 # EXTRA adds config overrides to every stage (the same for all four world models); EVAL_ARGS adds uno eval
 # options to E (quick options are named in the tables' header); CONFIG (default medium) names the config
 # (CONFIG=small with a tiny EXTRA is a CPU smoke test of this script); INSTALL=0 skips the install.
@@ -69,12 +70,8 @@ occ4d() {
   timeout --signal=TERM "$LIMIT" "${UNO[@]}" train --config "${OCC4D_CONFIG:-4docc_medium}" --out "$OUT/4docc" --resume \
     run.progress=false "${EXTRA_ARGS[@]}"
 }
-baseline() {
-  timeout --signal=TERM "$LIMIT" "${UNO[@]}" eval --checkpoint "$CKPT/uno.pt" --out "$OUT/baselines" \
-    --train-only "$1" run.progress=false "${EXTRA_ARGS[@]}"
-}
-free_space() { baseline free-space; }
-depth_rendering() { baseline depth-rendering; }
+free_space() { train free_space_rendering loss.mode=free_space_rendering; }
+depth_rendering() { train depth_rendering loss.mode=depth_rendering; }
 export_ckpt() {  # $1 source checkpoint, $2 name
   "${UNO[@]}" weights --checkpoint "$1" --out "$CKPT/$2.pt" --bf16
   "$PY" -c 'import sys; from uno.train import load_checkpoint; print(sys.argv[2], "step", load_checkpoint(sys.argv[1])["step"])' \
@@ -88,8 +85,8 @@ case "$STAGE" in
     export_ckpt "$OUT/unbalanced/checkpoint.pt" unbalanced ;;
   CD)
     together free_space depth_rendering occ4d
-    export_ckpt "$OUT/baselines/free_space_rendering.pt" free_space_rendering
-    export_ckpt "$OUT/baselines/depth_rendering.pt" depth_rendering
+    export_ckpt "$OUT/free_space_rendering/checkpoint.pt" free_space_rendering
+    export_ckpt "$OUT/depth_rendering/checkpoint.pt" depth_rendering
     export_ckpt "$OUT/4docc/checkpoint.pt" 4docc ;;
   R)
     models=(--checkpoint "UnO=$CKPT/uno.pt" --checkpoint "Unbalanced UnO=$CKPT/unbalanced.pt"

@@ -1,5 +1,9 @@
-"""Ray geometry shared by pseudo-labelling and the held-out evaluation."""
+"""Ray geometry shared by pseudo-labelling, the ray-objective training and the held-out evaluation; a window's
+future rays, those of the sweeps nearest given horizons, and seeded per-sweep picks."""
 
+from typing import Dict, Optional, Sequence
+
+import numpy as np
 import torch
 
 
@@ -34,3 +38,64 @@ def clip_rays_to_roi(origins: torch.Tensor, points: torch.Tensor, pos_mask: torc
     clipped_origins = torch.where((u_in == 0)[:, None], origins, origins + u_in[:, None] * ray)
     clipped_points = torch.where((u_out == 1)[:, None], points, origins + u_out[:, None] * ray)
     return clipped_origins, clipped_points, pos_mask & (u_out_raw >= 1.0) & (u_in < 1.0)
+
+
+def future_rays(sample: Dict, device) -> Dict[str, torch.Tensor]:
+    """The future rays (sweep >= 1) of a window: origins [R, 3], unit directions [R, 3], depths [R] (m),
+    times [R] (s) and sweep [R] (1 = first future sweep), on ``device``."""
+    keep = sample["rays_sweep"] >= 1
+    origins = sample["rays_origin"][keep].to(device)
+    vec = sample["rays_point"][keep].to(device) - origins
+    depth = vec.norm(dim=1)
+    ok = depth > 0  # a return at its own origin has no direction
+    return {"origins": origins[ok], "directions": vec[ok] / depth[ok, None], "depth": depth[ok],
+            "times": sample["rays_time"][keep].to(device)[ok], "sweep": sample["rays_sweep"][keep].to(device)[ok]}
+
+
+def select_horizons(rays: Dict[str, torch.Tensor], horizons: Sequence[float], period_s: float,
+                    where: str) -> Dict[str, int]:
+    """{horizon label ('0.6s'): future sweep id} of one window: per horizon (s), the sweep whose earliest
+    emission time is nearest it. Raises ValueError naming the horizon and ``where`` when none is within
+    ``period_s / 2`` (the data cannot give that horizon)."""
+    ids = torch.unique(rays["sweep"]).tolist()
+    if not ids:
+        raise ValueError(f"{where}: the window has no future sweep")
+    starts = [float(rays["times"][rays["sweep"] == i].min()) for i in ids]
+    out = {}
+    for h in horizons:
+        k = min(range(len(ids)), key=lambda j: abs(starts[j] - h))
+        if abs(starts[k] - h) > period_s / 2:
+            raise ValueError(f"{where}: no future sweep within half a sweep period ({period_s / 2:.3f} s) of "
+                             f"horizon {h} s; the window's future sweeps start at "
+                             f"{', '.join(f'{t:.3f}' for t in starts)} s")
+        out[f"{h:.1f}s"] = ids[k]
+    return out
+
+
+def horizon_rays(sample: Dict, device, horizons: Optional[Sequence[float]], period_s: Optional[float],
+                 where: str) -> Dict[str, torch.Tensor]:
+    """``future_rays`` of the window, only those of the sweeps nearest ``horizons`` (all when None)."""
+    rays = future_rays(sample, device)
+    if horizons is None:
+        return rays
+    keep = torch.zeros_like(rays["sweep"], dtype=torch.bool)
+    for sweep in select_horizons(rays, horizons, period_s, where).values():
+        keep |= rays["sweep"] == sweep
+    return {k: v[keep] for k, v in rays.items()}
+
+
+def pick_per_sweep(sweep: torch.Tensor, per_sweep: int, gen: np.random.Generator) -> torch.Tensor:
+    """int64 indices: ``per_sweep`` rays drawn uniformly from each sweep id (all of a smaller sweep)."""
+    sweep_np = sweep.cpu().numpy()
+    picks = []
+    for s in np.unique(sweep_np):
+        members = np.flatnonzero(sweep_np == s)
+        picks.append(gen.choice(members, size=min(per_sweep, members.size), replace=False))
+    return torch.from_numpy(np.concatenate(picks)).to(sweep.device)
+
+
+def sweep_period_s(dataset) -> float:
+    """The sweep period (s) of a ``WindowDataset``: the median over its logs."""
+    import statistics
+
+    return statistics.median(log.sweep_period_ns for log in dataset.logs) / 1e9

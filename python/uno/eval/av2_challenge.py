@@ -348,7 +348,7 @@ def score_submission(annotation_path, submission_path, mode: str = "evalkit") ->
 class ChallengeFrame:
     """Puts a window's future rays in the challenge's frame (module docstring), for ``forecast``'s scoring.
 
-    ``frame(index, rays)`` with ``rays`` of ``ray_training.future_rays`` (ego frame at t') returns (rays,
+    ``frame(index, rays)`` with ``rays`` of ``uno.data.rays.future_rays`` (ego frame at t') returns (rays,
     score_transform): the same returns with each sweep's rays from one origin, the up-LiDAR at that sweep's
     timestamp (still in the ego frame at t', so every method predicts on them as on any ray), returns on
     the ego vehicle removed, and the [4, 4] transform to the current up-LiDAR frame in which the near field

@@ -1,7 +1,7 @@
 """Depth predictors for point cloud forecasting, all called the same way: ``method(sample, rays) -> [R]``
 (or {row name: [R]} for ``UnOReadouts``, which reads several rows from one decode).
 
-``sample`` is a window dict, ``rays`` the dict of ``ray_training.future_rays`` (origins, unit directions,
+``sample`` is a window dict, ``rays`` the dict of ``uno.data.rays.future_rays`` (origins, unit directions,
 times); the result is the predicted depth (m) of each ray. The paper's methods:
 
 - ``LearnedRendering``: a world model + the learned rendering head (UnO, Unbalanced UnO,
@@ -26,9 +26,10 @@ from typing import Callable, Dict, Sequence, Tuple
 import torch
 
 import uno_ext
-from uno.model.renderer import RendererConfig, RenderHead, inference_autocast, logits_along_rays, ray_queries
+from uno.model.renderer import (RendererConfig, RenderHead, inference_autocast, logits_along_rays,
+                                occupancy_along_rays, ray_queries)
 
-from .ray_training import encode_window, occupancy_along_rays
+from .ray_training import encode_window
 
 Readout = Callable[[torch.Tensor, torch.Tensor], Dict[str, torch.Tensor]]
 """(logits [r, N_r], inside [r, N_r]) of a chunk of rays -> {row name: depth [r]}."""

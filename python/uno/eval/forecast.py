@@ -17,9 +17,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from uno.data.rays import future_rays, select_horizons
+
 from .pointcloud_metrics import (METRICS, MODES, MetricAccumulator, depth_errors, frame_metrics_4docc,
                                  frame_metrics_evalkit, ray_errors_4docc)
-from .ray_training import future_rays, select_horizons
 
 DepthMethod = Callable[[Dict, Dict[str, torch.Tensor]], Union[torch.Tensor, Dict[str, torch.Tensor]]]
 """(window, rays) -> depth [R] (m), or {row name: depth [R]} for a method that gives several rows."""

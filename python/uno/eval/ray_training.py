@@ -1,9 +1,8 @@
-"""Training on future LiDAR rays: the learned renderer (UnO frozen, L1 on depth) and the world-model
-baselines Depth-Rendering (L1 on the expected depth) and Free-Space-Rendering (cross-entropy of
-1 - cummax(occupancy) against visibility), as in the paper's appendix. Every step draws
-``rays_per_sweep`` rays from each horizon's sweep of one window (paper: 90 x 5 horizons = 450); the
-renderer trains until its L1 on held-out training windows stops improving (early stopping, the best
-step's weights kept).
+"""Training the learned renderer on future LiDAR rays (UnO frozen, L1 on depth), as in the paper's appendix.
+Every step draws ``rays_per_sweep`` rays from each horizon's sweep of one window (paper: 90 x 5 horizons =
+450); the renderer trains until its L1 on held-out training windows stops improving (early stopping, the
+best step's weights kept). The world-model baselines trained on rays (Depth- and Free-Space-Rendering) train
+with ``uno train`` (``loss.mode``, ``uno.train.ray_batch``).
 """
 
 import copy
@@ -12,57 +11,11 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from tqdm import tqdm
 
-import uno_ext
+from uno.data.rays import horizon_rays, pick_per_sweep
 from uno.model.renderer import RendererConfig, RenderHead, logits_along_rays
 
-RAY_OBJECTIVES = ("depth_rendering", "free_space_rendering")
-
-
-def future_rays(sample: Dict, device) -> Dict[str, torch.Tensor]:
-    """The future rays (sweep >= 1) of a window: origins [R, 3], unit directions [R, 3], depths [R] (m),
-    times [R] (s) and sweep [R] (1 = first future sweep), on ``device``."""
-    keep = sample["rays_sweep"] >= 1
-    origins = sample["rays_origin"][keep].to(device)
-    vec = sample["rays_point"][keep].to(device) - origins
-    depth = vec.norm(dim=1)
-    ok = depth > 0  # a return at its own origin has no direction
-    return {"origins": origins[ok], "directions": vec[ok] / depth[ok, None], "depth": depth[ok],
-            "times": sample["rays_time"][keep].to(device)[ok], "sweep": sample["rays_sweep"][keep].to(device)[ok]}
-
-
-def select_horizons(rays: Dict[str, torch.Tensor], horizons: Sequence[float], period_s: float,
-                    where: str) -> Dict[str, int]:
-    """{horizon label ('0.6s'): future sweep id} of one window: per horizon (s), the sweep whose earliest
-    emission time is nearest it. Raises ValueError naming the horizon and ``where`` when none is within
-    ``period_s / 2`` (the data cannot give that horizon)."""
-    ids = torch.unique(rays["sweep"]).tolist()
-    if not ids:
-        raise ValueError(f"{where}: the window has no future sweep")
-    starts = [float(rays["times"][rays["sweep"] == i].min()) for i in ids]
-    out = {}
-    for h in horizons:
-        k = min(range(len(ids)), key=lambda j: abs(starts[j] - h))
-        if abs(starts[k] - h) > period_s / 2:
-            raise ValueError(f"{where}: no future sweep within half a sweep period ({period_s / 2:.3f} s) of "
-                             f"horizon {h} s; the window's future sweeps start at "
-                             f"{', '.join(f'{t:.3f}' for t in starts)} s")
-        out[f"{h:.1f}s"] = ids[k]
-    return out
-
-
-def horizon_rays(sample: Dict, device, horizons: Optional[Sequence[float]], period_s: Optional[float],
-                 where: str) -> Dict[str, torch.Tensor]:
-    """``future_rays`` of the window, only those of the sweeps nearest ``horizons`` (all when None)."""
-    rays = future_rays(sample, device)
-    if horizons is None:
-        return rays
-    keep = torch.zeros_like(rays["sweep"], dtype=torch.bool)
-    for sweep in select_horizons(rays, horizons, period_s, where).values():
-        keep |= rays["sweep"] == sweep
-    return {k: v[keep] for k, v in rays.items()}
 
 
 def holdout_split(dataset, n_val: int) -> Tuple[List[int], List[int]]:
@@ -84,16 +37,6 @@ def holdout_split(dataset, n_val: int) -> Tuple[List[int], List[int]]:
     if train is None:
         train = [i for i in range(n) if i not in val] or val
     return train, val
-
-
-def pick_per_sweep(sweep: torch.Tensor, per_sweep: int, gen: np.random.Generator) -> torch.Tensor:
-    """int64 indices: ``per_sweep`` rays drawn uniformly from each sweep id (all of a smaller sweep)."""
-    sweep_np = sweep.cpu().numpy()
-    picks = []
-    for s in np.unique(sweep_np):
-        members = np.flatnonzero(sweep_np == s)
-        picks.append(gen.choice(members, size=min(per_sweep, members.size), replace=False))
-    return torch.from_numpy(np.concatenate(picks)).to(sweep.device)
 
 
 def encode_window(model, sample: Dict, device) -> torch.Tensor:
@@ -230,54 +173,3 @@ def fit_renderers(pairs: Dict[str, Tuple[torch.nn.Module, RenderHead]], dataset,
 def fit_renderer(model, head: RenderHead, dataset, device, **kwargs) -> Dict:
     """``fit_renderers`` of one (model, head) pair; returns its record."""
     return fit_renderers({"head": (model, head)}, dataset, device, **kwargs)["head"]
-
-
-def occupancy_along_rays(logits: torch.Tensor, inside: torch.Tensor) -> torch.Tensor:
-    """Probabilities [R, N_r] (float32, contiguous): sigmoid of the logits inside the ROI, 0 outside."""
-    return (torch.sigmoid(logits.float()) * inside).contiguous()
-
-
-def ray_objective(kind: str, logits: torch.Tensor, inside: torch.Tensor, depth: torch.Tensor,
-                  cfg: RendererConfig) -> torch.Tensor:
-    """The loss of a world-model baseline on rays with GT ``depth`` [R] (m).
-
-    ``depth_rendering``: mean |d - E[l]| with E[l] from ``render_depth(mode="expected")``.
-    ``free_space_rendering``: mean BCE of v^ = 1 - cummax(o) (``render_depth(mode="free_space")``) against
-    v_i = 1 for samples before the return (step * i < d) and 0 after it.
-    """
-    occ = occupancy_along_rays(logits, inside)
-    if kind == "depth_rendering":
-        return (uno_ext.render_depth(occ, cfg.step, mode="expected") - depth).abs().mean()
-    if kind == "free_space_rendering":
-        free = uno_ext.render_depth(occ, cfg.step, mode="free_space")
-        sample_depth = torch.arange(cfg.n_points, device=depth.device, dtype=depth.dtype) * cfg.step
-        visible = (sample_depth[None, :] < depth[:, None]).to(free.dtype)
-        return F.binary_cross_entropy(free.clamp(1e-6, 1 - 1e-6), visible)
-    raise ValueError(f"argument 'kind' must be one of {RAY_OBJECTIVES}, got {kind!r}")
-
-
-def fit_ray_objective(model, kind: str, dataset, optimizer, scheduler, steps: int, grad_clip: float,
-                      cfg: RendererConfig, device, seed: int = 0, horizons: Optional[Sequence[float]] = None,
-                      period_s: Optional[float] = None, workers: int = 0, progress: bool = True) -> List[float]:
-    """Trains the world model ``model`` (already on ``device``) with a ray objective (``ray_objective``) for
-    ``steps`` windows by ``optimizer`` and ``scheduler`` (stepped once a window; the benchmark passes UnO's
-    AdamW with warm-up + cosine), clipping the gradient norm to ``grad_clip`` (0: no clipping); each step
-    on ``rays_per_sweep`` rays of each horizon's sweep (``horizon_rays``); ``workers`` processes load
-    windows."""
-    model.train()
-    gen, losses = np.random.default_rng(seed), []
-    stream = window_stream(dataset, range(len(dataset)), steps, seed + 2, workers)
-    for index, sample in tqdm(stream, total=steps, desc=kind, unit="step", disable=not progress):
-        rays = _pick_rays(sample, index, cfg, device, gen, horizons, period_s)
-        z = encode_window(model, sample, device)
-        logits, inside = logits_along_rays(model, z, rays["origins"], rays["directions"], rays["times"], cfg)
-        loss = ray_objective(kind, logits, inside, rays["depth"], cfg)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
-        optimizer.step()
-        scheduler.step()
-        losses.append(float(loss.detach()))
-    model.eval()
-    return losses

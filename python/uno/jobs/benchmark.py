@@ -16,30 +16,32 @@ checkpoint's ``data.root`` stays the training windows the renderer learns from).
 
 import dataclasses
 import json
-import statistics
 from pathlib import Path
 from typing import Dict, Optional, Sequence
 
 import torch
 
+from uno.data.rays import horizon_rays, sweep_period_s
 from uno.data.windows import EVAL_HORIZONS_S
 from uno.eval import baselines
 from uno.eval.av2_challenge import ChallengeFrame
 from uno.eval.forecast import evaluate_forecasts, non_overlapping_windows, paired_bootstrap, write_results
 from uno.eval.pointcloud_metrics import MODES
-from uno.eval.ray_training import fit_ray_objective, fit_renderers, horizon_rays
+from uno.eval.ray_training import fit_renderers
 from uno.model.renderer import RendererConfig, RenderHead
-from uno.train.build import build_dataset, build_model, build_trainer, load_model
-from uno.train.checkpoint import load_checkpoint, rng_state, save_checkpoint
+from uno.train.build import build_dataset, build_trainer, load_model
+from uno.train.checkpoint import load_checkpoint
 from uno.train.config import TrainConfig, apply_override, from_dict
 from uno.train.distributed import pick_device
-from uno.train.schedule import make_optimizer, make_scheduler
 
 HELD_OUT_SEED_OFFSET = 10_000  # as ``uno demo``: held-out synthetic logs use seeds no training log uses
 THRESHOLDS = (0.5, 0.8, 0.9, 0.95)
 RAYTRACING_VOXEL = 0.2  # metres
 BASELINES = ("Unbalanced UnO", "Free-Space-Rendering", "Depth-Rendering")
-RAY_OBJECTIVE = {"Depth-Rendering": "depth_rendering", "Free-Space-Rendering": "free_space_rendering"}
+LOSS_MODE = {"Unbalanced UnO": "unbalanced", "Free-Space-Rendering": "free_space_rendering",
+             "Depth-Rendering": "depth_rendering"}
+BASELINE_FOLDER = {"Unbalanced UnO": "unbalanced_uno", "Free-Space-Rendering": "free_space_rendering",
+                   "Depth-Rendering": "depth_rendering"}
 
 
 def _config_of(checkpoint, overrides: Sequence[str]) -> TrainConfig:
@@ -63,33 +65,15 @@ def check_same_setup(name: str, checkpoint, cfg: TrainConfig) -> None:
                              f"checkpoint's is {mine!r}; evaluate world models of one preset and data")
 
 
-def period_s(dataset) -> float:
-    """The sweep period (s) of a ``WindowDataset``: the median over its logs."""
-    return statistics.median(log.sweep_period_ns for log in dataset.logs) / 1e9
-
-
-def train_world_model(name: str, cfg: TrainConfig, out: Path, device, rcfg: RendererConfig, train_set,
-                      horizons: Sequence[float]):
-    """Trains baseline ``name`` on ``cfg``'s data and schedule into ``out``; returns (model, checkpoint path)."""
-    if name == "Unbalanced UnO":
-        tree = cfg.to_dict()
-        tree["loss"]["mode"], tree["run"]["out_dir"] = "unbalanced", str(out / "unbalanced_uno")
-        trainer = build_trainer(from_dict(TrainConfig, tree, ""), resume=True)
-        trainer.fit()
-        return trainer.model.eval(), out / "unbalanced_uno" / "checkpoint.pt"
-    torch.manual_seed(cfg.run.seed)
-    model = build_model(cfg.model).to(device)
-    kind = RAY_OBJECTIVE[name]
-    optimizer = make_optimizer(model, cfg.optim)
-    fit_ray_objective(model, kind, train_set, optimizer, make_scheduler(optimizer, cfg.optim),
-                      cfg.optim.total_steps, cfg.optim.grad_clip, rcfg, device, seed=cfg.run.seed,
-                      horizons=horizons, period_s=period_s(train_set), workers=cfg.data.num_workers,
-                      progress=cfg.run.progress)
-    path = out / f"{kind}.pt"  # a checkpoint ``load_model`` (and so ``uno eval --free-space ...``) reads back
-    save_checkpoint(path, {"model": model.state_dict(), "optimizer": {}, "scheduler": {},
-                           "step": cfg.optim.total_steps, "sampler": {}, "rng": rng_state(),
-                           "config": cfg.to_dict()})
-    return model, path
+def train_world_model(name: str, cfg: TrainConfig, out: Path):
+    """Trains baseline ``name`` (one of ``BASELINES``) on ``cfg``'s data and schedule with ``uno train``'s
+    trainer into ``out / <folder>`` (resumable: a run cut short goes on); returns (model, checkpoint path)."""
+    tree = cfg.to_dict()
+    tree["loss"]["mode"] = LOSS_MODE[name]
+    tree["run"]["out_dir"] = str(out / BASELINE_FOLDER[name])
+    trainer = build_trainer(from_dict(TrainConfig, tree, ""), resume=True)
+    trainer.fit()
+    return trainer.model.eval(), Path(tree["run"]["out_dir"]) / "checkpoint.pt"
 
 
 def _renderers(models: Dict[str, tuple], rcfg: RendererConfig, cfg: TrainConfig, out: Path, device, train_set,
@@ -120,7 +104,7 @@ def _renderers(models: Dict[str, tuple], rcfg: RendererConfig, cfg: TrainConfig,
         for _, head, *_ in pending.values():  # initialised in the seeded order
             head.load_state_dict(RenderHead(rcfg).state_dict())
         fits = fit_renderers({n: (m, h) for n, (m, h, *_) in pending.items()}, train_set, device, steps=steps,
-                             seed=cfg.run.seed, horizons=horizons, period_s=period_s(train_set),
+                             seed=cfg.run.seed, horizons=horizons, period_s=sweep_period_s(train_set),
                              workers=cfg.data.num_workers, progress=progress)
         for name, (model, head, weights, record, source) in pending.items():
             fit = {**{k: v for k, v in fits[name].items() if k != "losses"}, "renderer": config, "steps_cap": steps,
@@ -173,7 +157,7 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
     horizons = tuple(horizons or EVAL_HORIZONS_S[cfg.data.dataset])
     train_set = build_dataset(cfg.data, cfg.run.seed)
     held_out, split = _held_out(cfg, eval_root, held_out_seed)
-    period = period_s(held_out)
+    period = sweep_period_s(held_out)
     for name, data in (("held-out", held_out), ("training", train_set)):  # fail before any training
         if len(data) == 0:
             raise ValueError(f"the {name} data has no complete window")
@@ -191,8 +175,7 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
     print(f"evaluating on {split}; protocols: {', '.join(modes)}", flush=True)
 
     if train_only:
-        trained = {name: train_world_model(name, cfg, out, device, rcfg, train_set, horizons)[1]
-                   for name in train_only}
+        trained = {name: train_world_model(name, cfg, out)[1] for name in train_only}
         print("trained: " + ", ".join(f"{k} -> {v}" for k, v in trained.items()))
         return {}
     uno = load_model(checkpoint, device)
@@ -201,8 +184,7 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
         if name in given:
             world_models[name] = load_model(given[name], device)
         elif train_baselines:
-            world_models[name], trained[name] = train_world_model(name, cfg, out, device, rcfg, train_set,
-                                                                  horizons)
+            world_models[name], trained[name] = train_world_model(name, cfg, out)
 
     methods, renderer_fits = {}, {}
     if hasattr(held_out, "occupancy"):

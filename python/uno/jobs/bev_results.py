@@ -9,21 +9,20 @@ frozen on 100 frames as the paper does), in stages that each fit one call of a f
     python -m uno.jobs.bev_results next --out OUT --minutes 7     # or: the next unfinished stages, in order
 
 Every stage skips what is already complete in OUT and resumes what is not (exactly: checkpoints), and
-with ``--minutes M`` pauses cleanly at the first validation after M minutes; run it again to go on
-(``pretrain fsr|dr`` trains in one go: size ``optim.total_steps`` to the call). On one GPU, in calls of
-at most 9 minutes, repeating a stage until it no longer prints "paused":
+with ``--minutes M`` pauses cleanly at the first validation after M minutes; run it again to go on. On one
+GPU, in calls of at most 9 minutes, repeating a stage until it no longer prints "paused":
 
     W="--pretrain-override data.num_workers=8"; F="--override data.num_workers=8 --minutes 7"
     python -m uno.jobs.bev_results pretrain uno --out OUT $W --minutes 7
     python -m uno.jobs.bev_results pretrain unbalanced --out OUT $W --minutes 7
-    python -m uno.jobs.bev_results pretrain fsr --out OUT $W
-    python -m uno.jobs.bev_results pretrain dr --out OUT $W
+    python -m uno.jobs.bev_results pretrain fsr --out OUT $W --minutes 7
+    python -m uno.jobs.bev_results pretrain dr --out OUT $W --minutes 7
     python -m uno.jobs.bev_results finetune uno --out OUT $F        # then uno_frozen, implicito, mp3
     python -m uno.jobs.bev_results ablation --out OUT $F
     python -m uno.jobs.bev_results report --out OUT
 
-or the same plan in one command repeated until it prints the report (a world model that cannot pause
-starts only at the beginning of a call): ``python -m uno.jobs.bev_results next --out OUT $W $F``.
+or the same plan in one command repeated until it prints the report:
+``python -m uno.jobs.bev_results next --out OUT $W $F``.
 
 Layout: ``OUT/pretrain/<method>/checkpoint.pt`` (copy a checkpoint there to reuse one),
 ``OUT/runs/<method>/<budget>/`` (``checkpoint.pt``, ``finetune.json``, ``bev_eval_<grid>.json``, pictures,
@@ -32,19 +31,18 @@ Layout: ``OUT/pretrain/<method>/checkpoint.pt`` (copy a checkpoint there to reus
 
 import argparse
 import json
-import shutil
 import time
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
-from uno.train.build import build_dataset, build_trainer
-from uno.train.config import TrainConfig, from_dict, load_config
-from uno.train.distributed import pick_device
+from uno.train.build import build_trainer
+from uno.train.config import load_config
 from uno.train.finetune import run_finetune
 
 from .eval_bev import run_eval_bev
 
 PRETRAIN = {"uno": "UnO", "unbalanced": "Unbalanced UnO", "fsr": "Free-Space-Rendering", "dr": "Depth-Rendering"}
+LOSS_MODE = {"uno": "balanced", "unbalanced": "unbalanced", "fsr": "free_space_rendering", "dr": "depth_rendering"}
 FINETUNE = {"uno": ("UnO", "bev", False), "uno_frozen": ("UnO frozen", "bev", True),
             "implicito": ("ImplicitO", "implicito", False), "mp3": ("MP3", "mp3", False)}
 BUDGETS = ("1", "10", "100", "1000", "all")
@@ -68,34 +66,17 @@ class _Deadline:
 
 
 def pretrain(method: str, out: Path, config: str, overrides: Sequence[str], deadline: Optional[float]) -> Path:
-    """Trains the world model of a pre-training procedure into ``out/pretrain/<method>/checkpoint.pt``."""
-    from uno.jobs.benchmark import _world_model
-    from uno.model.renderer import RendererConfig
-
+    """Trains the world model of a pre-training procedure into ``out/pretrain/<method>/checkpoint.pt`` with
+    ``uno train``'s trainer (``loss.mode`` names the procedure); resumable, paused at ``deadline``."""
     folder = out / "pretrain" / method
     path = folder / "checkpoint.pt"
-    cfg = load_config(config, [f"run.out_dir={folder}", *overrides])
-    if method in ("uno", "unbalanced"):
-        if method == "unbalanced":
-            tree = cfg.to_dict()
-            tree["loss"]["mode"] = "unbalanced"
-            cfg = from_dict(TrainConfig, tree, "")
-        trainer = build_trainer(cfg, resume=True)
-        trainer.validator = _Deadline(deadline)
-        if trainer.step < cfg.optim.total_steps:
-            trainer.fit()
-        if trainer.step < cfg.optim.total_steps:
-            print(f"paused at step {trainer.step} of {cfg.optim.total_steps} (--minutes); run again to go on")
-        return path
-    if path.exists():
-        return path
-    device = pick_device(cfg.run.device)
-    name = PRETRAIN[method]
-    # Not resumable and not paused by --minutes: size optim.total_steps to the call (one window per step).
-    _world_model(name, cfg, None, True, folder, device, RendererConfig.preset(cfg.model.preset),
-                 build_dataset(cfg.data, cfg.run.seed))
-    kind = {"fsr": "free_space_rendering", "dr": "depth_rendering"}[method]
-    shutil.move(str(folder / f"{kind}.pt"), path)
+    cfg = load_config(config, [f"run.out_dir={folder}", f"loss.mode={LOSS_MODE[method]}", *overrides])
+    trainer = build_trainer(cfg, resume=True)
+    trainer.validator = _Deadline(deadline)
+    if trainer.step < cfg.optim.total_steps:
+        trainer.fit()
+    if trainer.step < cfg.optim.total_steps:
+        print(f"paused at step {trainer.step} of {cfg.optim.total_steps} (--minutes); run again to go on")
     return path
 
 
@@ -203,8 +184,8 @@ def _complete(stage: str, method: Optional[str], out: Path, a) -> bool:
 
     if stage == "pretrain":
         path = out / "pretrain" / method / "checkpoint.pt"
-        if not path.exists() or method in ("fsr", "dr"):
-            return path.exists()
+        if not path.exists():
+            return False
         total = load_config(a.pretrain_config, a.pretrain_override).optim.total_steps
         return load_checkpoint(path)["step"] >= total
     if stage == "report":
@@ -236,13 +217,12 @@ def run_stage(stage: str, method: Optional[str], a, out: Path, deadline: Optiona
 
 
 def run_next(a, out: Path, deadline: Optional[float], datasets: dict) -> None:
-    """Works through ``PLAN`` in order from the first stage not complete until the deadline. A world model
-    that cannot pause (fsr, dr) starts only as the first thing of a call."""
+    """Works through ``PLAN`` in order from the first stage not complete until the deadline."""
     ran = False
     for stage, method in PLAN:
         if _complete(stage, method, out, a):
             continue
-        if ran and (method in ("fsr", "dr") or (deadline is not None and time.time() > deadline)):
+        if ran and deadline is not None and time.time() > deadline:
             print(f"next call: {stage} {method or ''}".rstrip(), flush=True)
             return
         print(f"== {stage} {method or ''}".rstrip(), flush=True)

@@ -13,8 +13,11 @@ from dataclasses import dataclass
 from typing import Optional, Tuple
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
+
+import uno_ext
 
 
 @dataclass
@@ -182,3 +185,30 @@ def render_rays(model, head: RenderHead, z: torch.Tensor, origins: torch.Tensor,
             logits, inside = logits_along_rays(model, z, origins[sl], directions[sl], times[sl], head.cfg)
             out[sl] = head(logits, inside).float()
     return out
+
+
+RAY_OBJECTIVES = ("depth_rendering", "free_space_rendering")  # the world-model baselines' losses
+
+
+def occupancy_along_rays(logits: torch.Tensor, inside: torch.Tensor) -> torch.Tensor:
+    """Probabilities [R, N_r] (float32, contiguous): sigmoid of the logits inside the ROI, 0 outside."""
+    return (torch.sigmoid(logits.float()) * inside).contiguous()
+
+
+def ray_objective(kind: str, logits: torch.Tensor, inside: torch.Tensor, depth: torch.Tensor,
+                  cfg: RendererConfig) -> torch.Tensor:
+    """The loss of a world-model baseline on rays with GT ``depth`` [R] (m).
+
+    ``depth_rendering``: mean |d - E[l]| with E[l] from ``render_depth(mode="expected")``.
+    ``free_space_rendering``: mean BCE of v^ = 1 - cummax(o) (``render_depth(mode="free_space")``) against
+    v_i = 1 for samples before the return (step * i < d) and 0 after it.
+    """
+    occ = occupancy_along_rays(logits, inside)
+    if kind == "depth_rendering":
+        return (uno_ext.render_depth(occ, cfg.step, mode="expected") - depth).abs().mean()
+    if kind == "free_space_rendering":
+        free = uno_ext.render_depth(occ, cfg.step, mode="free_space")
+        sample_depth = torch.arange(cfg.n_points, device=depth.device, dtype=depth.dtype) * cfg.step
+        visible = (sample_depth[None, :] < depth[:, None]).to(free.dtype)
+        return F.binary_cross_entropy(free.clamp(1e-6, 1 - 1e-6), visible)
+    raise ValueError(f"argument 'kind' must be one of {RAY_OBJECTIVES}, got {kind!r}")

@@ -9,6 +9,7 @@ from typing import Optional, Union
 import torch
 
 from uno.data.rays import clip_rays_to_roi
+from uno.model.renderer import RAY_OBJECTIVES, RendererConfig
 
 from .checkpoint import load_checkpoint
 from .config import DataSection, LossSection, ModelSection, TrainConfig, from_dict
@@ -101,13 +102,24 @@ def build_trainer(cfg: TrainConfig, dist_info: Optional[DistInfo] = None, resume
     seed_everything(cfg.run.seed)  # before the model: its initialisation is part of the run
     model = build_model(cfg.model)
     dataset = build_dataset(cfg.data, cfg.run.seed)
+    objective = None
     if cfg.model.architecture == "4docc":
         from .occ4d_batch import RenderRayBatch
 
         make_batch = RenderRayBatch(model.cfg)
+    elif cfg.loss.mode in RAY_OBJECTIVES:
+        from uno.data.rays import sweep_period_s
+        from uno.data.windows import EVAL_HORIZONS_S
+
+        from .ray_batch import RayObjective, RayObjectiveBatch
+
+        renderer = RendererConfig.preset(cfg.model.preset)
+        make_batch = RayObjectiveBatch(renderer, (model.cfg.x_range, model.cfg.y_range),
+                                       EVAL_HORIZONS_S[cfg.data.dataset], sweep_period_s(dataset))
+        objective = RayObjective(cfg.loss.mode, renderer)
     else:
         make_batch = PseudoLabelBatch(cfg.loss, (model.cfg.x_range, model.cfg.y_range))
-    return Trainer(cfg, model, dataset, make_batch, dist_info=dist_info, resume=resume)
+    return Trainer(cfg, model, dataset, make_batch, dist_info=dist_info, resume=resume, objective=objective)
 
 
 def load_model(checkpoint: Union[str, Path], device: Union[str, torch.device] = "cpu") -> torch.nn.Module:

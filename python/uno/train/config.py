@@ -40,7 +40,9 @@ class DataSection:
 class LossSection:
     """Pseudo-label sampling and the BCE objective (paper: balanced, N+ = N- = 900 000)."""
 
-    mode: str = "balanced"  # balanced: N+ on R+ and N- on R-; unbalanced: N+ + N- uniform on rays
+    # balanced: N+ on R+ and N- on R-; unbalanced: N+ + N- uniform on rays; depth_rendering /
+    # free_space_rendering: the ray-objective baselines (uno.train.ray_batch; n_pos, n_neg, delta unused)
+    mode: str = "balanced"
     n_pos: int = 900_000
     n_neg: int = 900_000
     delta: float = 0.1  # length of the positive segment behind each return, metres
@@ -96,7 +98,7 @@ class TrainConfig:
 
 CHOICES = {
     ("model", "architecture"): ("uno", "4docc"),
-    ("loss", "mode"): ("balanced", "unbalanced"),
+    ("loss", "mode"): ("balanced", "unbalanced", "depth_rendering", "free_space_rendering"),
     ("optim", "nonfinite"): ("stop", "skip"),
     ("run", "precision"): ("auto", "bf16", "fp32"),
     ("run", "device"): ("auto", "cpu", "cuda"),

@@ -73,8 +73,9 @@ def bce_objective(logits: torch.Tensor, labels: torch.Tensor) -> tuple:
 class Trainer:
     """Trains ``model`` (``model(points, points_batch, batch_size, queries) -> logits [B, Q]``).
 
-    The loss is ``model.training_objective(output, labels) -> (loss, hits [2, 2])`` where the model
-    defines one (a model trained on another signal, e.g. rendered depth), else :func:`bce_objective`.
+    The loss is ``objective(output, labels) -> (loss, hits [2, 2])``: the one given (e.g. a ray objective,
+    ``uno.train.ray_batch``), else ``model.training_objective`` where the model defines one (a model trained
+    on another signal, e.g. rendered depth), else :func:`bce_objective`.
 
     Seed (:func:`seed_everything`) before building the model so its initialisation is reproducible.
     With ``resume``, the newest readable of ``<run.out_dir>/checkpoint.pt`` and the checkpoint before
@@ -84,7 +85,7 @@ class Trainer:
 
     def __init__(self, cfg: TrainConfig, model: torch.nn.Module, dataset: Dataset,
                  make_batch: MakeBatch, dist_info: Optional[DistInfo] = None, resume: bool = False,
-                 validator: Optional[Validator] = None):
+                 validator: Optional[Validator] = None, objective: Optional[Callable] = None):
         self.cfg = cfg
         self.dist = dist_info or DistInfo(device=pick_device(cfg.run.device))
         self.device = self.dist.device
@@ -95,7 +96,7 @@ class Trainer:
         self.dataset = dataset
         self.make_batch = make_batch
         self.validator = validator
-        self.objective = getattr(model, "training_objective", bce_objective)
+        self.objective = objective or getattr(model, "training_objective", bce_objective)
         self.optimizer = make_optimizer(self.model, cfg.optim)
         self.scheduler = make_scheduler(self.optimizer, cfg.optim)
         self.bf16 = cfg.run.precision == "bf16" or (cfg.run.precision == "auto"
