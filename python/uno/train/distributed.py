@@ -1,6 +1,7 @@
 """torch.distributed set-up from torchrun's environment: NCCL on GPUs, gloo on CPUs."""
 
 import os
+import sys
 from dataclasses import dataclass
 
 import torch
@@ -60,5 +61,11 @@ def all_reduce_sum(t: torch.Tensor, info: DistInfo) -> torch.Tensor:
 
 
 def shutdown_distributed(info: DistInfo) -> None:
+    """Leaves the process group. After a run that ended normally it first waits for every process (one
+    that tears its connections down while another still writes its last checkpoint can abort in gloo's
+    threads); called while an exception propagates (from a ``finally``), it leaves at once, since the
+    other processes may never arrive."""
     if info.enabled and dist.is_initialized():
+        if sys.exc_info()[0] is None:
+            dist.barrier()
         dist.destroy_process_group()
