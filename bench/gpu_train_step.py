@@ -116,7 +116,7 @@ def kernel_table(prof, rows: int) -> str:
             totals[e.name] = totals.get(e.name, 0.0) + e.time_range.elapsed_us()
             calls[e.name] = calls.get(e.name, 0) + 1
     total = sum(totals.values())
-    lines = [f"| kernel | calls | self CUDA ms | % of kernel time |", "|---|---|---|---|"]
+    lines = ["| kernel | calls | self CUDA ms | % of kernel time |", "|---|---|---|---|"]
     for name in sorted(totals, key=totals.get, reverse=True)[:rows]:
         short = name if len(name) <= 90 else name[:87] + "..."
         lines.append(f"| `{short}` | {calls[name]} | {totals[name] / 1e3:.3f} | "
@@ -194,8 +194,8 @@ def main() -> None:
     peak = f"{torch.cuda.max_memory_allocated(dev) / 2**30:.1f}" if cuda else "-"
     card = describe(dev)
     mode = ("bf16" if bf16 else "fp32") + (", compiled" if args.compile else "")
-    print(f"\n| card | preset | queries | mode | step median s | step min s | peak GiB | loss |")
-    print(f"|---|---|---|---|---|---|---|---|")
+    print("\n| card | preset | queries | mode | step median s | step min s | peak GiB | loss |")
+    print("|---|---|---|---|---|---|---|---|")
     print(f"| {card} | {args.preset} | {n_pos} + {n_neg} | {mode} | "
           f"{walls[len(walls) // 2]:.3f} | {walls[0]:.3f} | {peak} | {runs[-1][2].item():.4f} |")
 

@@ -1,4 +1,5 @@
-// Shared by every op: the host/device qualifier and argument checks whose errors name the argument.
+// Shared by every op: the host/device qualifier, argument checks whose errors name the argument,
+// the contiguous view of an input and the CPU kernels' chunk size.
 //
 // Every check raises c10::Error (a Python RuntimeError) of the form
 //   "<op>: argument '<name>' <what is wrong>, got <what was given>"
@@ -6,8 +7,10 @@
 #pragma once
 
 #include <ATen/ATen.h>
+#include <ATen/Parallel.h>
 #include <c10/util/Exception.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <initializer_list>
@@ -70,6 +73,12 @@ inline void check_same_device(const at::Tensor& t, const at::Tensor& ref, const 
   check_defined(t, op, name);
   UNO_CHECK_ARG(t.device() == ref.device(), op, name, "must be on the device of '", ref_name,
                 "' (", ref.device(), "), got ", t.device());
+}
+
+// Items per at::parallel_for chunk for items of `work_per_item` multiply-adds each: about
+// GRAIN_SIZE of them per chunk (the CPU kernels of the two gathers).
+inline int64_t grain_for(int64_t work_per_item) {
+  return std::max<int64_t>(1, at::internal::GRAIN_SIZE / std::max<int64_t>(1, work_per_item));
 }
 
 // The kernels index their tensors as dense row-major buffers, but every entry point accepts

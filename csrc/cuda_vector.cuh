@@ -2,6 +2,7 @@
 // store per lane, so a channels-last row is read and written in coalesced transactions.
 #pragma once
 
+#include <algorithm>
 #include <cstdint>
 #include <initializer_list>
 #include <type_traits>
@@ -42,6 +43,15 @@ inline int lanes_for(int64_t vectors) {
   int lanes = 1;
   while (lanes < 32 && lanes < vectors) lanes *= 2;
   return lanes;
+}
+
+// Blocks of `per_block` items (threads, or queries) for `work` items: at least one, at most
+// kMaxBlocks (the kernels' grid-stride loops cover the rest).
+constexpr int64_t kMaxBlocks = int64_t(1) << 20;
+
+inline unsigned int blocks_for(int64_t work, int64_t per_block) {
+  return static_cast<unsigned int>(
+      std::min<int64_t>(kMaxBlocks, std::max<int64_t>(1, (work + per_block - 1) / per_block)));
 }
 
 }  // namespace uno

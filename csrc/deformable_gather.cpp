@@ -69,11 +69,6 @@ struct Shape {
   int64_t samples() const { return B * Q * K; }
 };
 
-// Samples per parallel_for chunk: about GRAIN_SIZE multiply-adds.
-inline int64_t grain_for(int64_t work_per_item) {
-  return std::max<int64_t>(1, at::internal::GRAIN_SIZE / std::max<int64_t>(1, work_per_item));
-}
-
 // Pointers of one backward call; a null output pointer means that gradient is not wanted.
 template <typename value_t, typename loc_t>
 struct BackwardArgs {

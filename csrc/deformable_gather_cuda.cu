@@ -45,7 +45,6 @@ using gather::store_sample_grad;
 using gather::kBackward;
 using gather::kForward;
 constexpr int kThreads = 256;
-constexpr int64_t kMaxBlocks = int64_t(1) << 20;  // grid-stride loops cover the rest
 constexpr int64_t kCellOrderBytes = 256;          // rows at least this wide take the cell order
 constexpr int64_t kBlockQueries = 256;            // contiguous queries per block (forward)
 constexpr int kChunk = 64;                        // sorted samples per group (cell-order backward)
@@ -447,11 +446,6 @@ __global__ void sample_backward_kernel(Dims n, int lanes, const value_t* __restr
   }
 }
 
-// Blocks for `work` items at `per_block` items a block (threads, or queries for the forward).
-unsigned int blocks_for(int64_t work, int64_t per_block = kThreads) {
-  return static_cast<unsigned int>(
-      std::min<int64_t>(kMaxBlocks, std::max<int64_t>(1, (work + per_block - 1) / per_block)));
-}
 
 Dims dims_of(const at::Tensor& value, const at::Tensor& loc) {
   return {value.size(0), value.size(1), value.size(2), value.size(3), loc.size(1), loc.size(2)};
@@ -464,7 +458,7 @@ std::pair<at::Tensor, at::Tensor> sort_by_cell(const Dims& n, const loc_t* loc, 
                                                cudaStream_t stream) {
   at::Tensor keys = at::empty({count}, opts.dtype(at::kLong));
   at::Tensor index = at::empty({count}, opts.dtype(at::kLong));
-  keys_kernel<loc_t><<<blocks_for(count), kThreads, 0, stream>>>(
+  keys_kernel<loc_t><<<blocks_for(count, kThreads), kThreads, 0, stream>>>(
       n, count, step, loc, keys.mutable_data_ptr<int64_t>(), index.mutable_data_ptr<int64_t>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();
   return sort_pairs_by_key(keys, index, n.num_keys(), stream);
@@ -523,7 +517,7 @@ __global__ void run_start_kernel(const int64_t* __restrict__ keys, int64_t count
 at::Tensor run_ranks(const at::Tensor& keys, cudaStream_t stream) {
   const int64_t count = keys.numel();
   at::Tensor flags = at::empty_like(keys), rank = at::empty_like(keys);
-  run_start_kernel<<<blocks_for(count), kThreads, 0, stream>>>(
+  run_start_kernel<<<blocks_for(count, kThreads), kThreads, 0, stream>>>(
       keys.const_data_ptr<int64_t>(), count, flags.mutable_data_ptr<int64_t>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();
   const int64_t* in = flags.const_data_ptr<int64_t>();
@@ -576,11 +570,12 @@ void backward_by_cell(const Dims& n, const value_t* g, const value_t* v, const l
     });
     if (!gv) return;
     at::Tensor starts = at::empty({n.num_keys() + 1}, opts.dtype(at::kLong));
-    starts_kernel<<<blocks_for(n.num_keys() + 1), kThreads, 0, stream>>>(
+    starts_kernel<<<blocks_for(n.num_keys() + 1, kThreads), kThreads, 0, stream>>>(
         keys.const_data_ptr<int64_t>(), samples, n.num_keys(), starts.mutable_data_ptr<int64_t>());
     C10_CUDA_KERNEL_LAUNCH_CHECK();
     const int lanes = lanes_for(n.C / V);
-    combine_kernel<value_t, V><<<blocks_for(n.B * n.H * n.W * lanes), kThreads, 0, stream>>>(
+    const unsigned int blocks = blocks_for(n.B * n.H * n.W * lanes, kThreads);
+    combine_kernel<value_t, V><<<blocks, kThreads, 0, stream>>>(
         n, lanes, part, starts.const_data_ptr<int64_t>(), slots, gv);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
@@ -595,8 +590,8 @@ void backward_by_sample(const Dims& n, const value_t* g, const value_t* v, const
     constexpr int V = decltype(vec)::value;
     const int lanes = lanes_for(n.C / V);
     const int64_t warps = (n.B * n.Q * n.K + 32 / lanes - 1) / (32 / lanes);
-    sample_backward_kernel<value_t, loc_t, V><<<blocks_for(warps * 32), kThreads, 0, stream>>>(
-        n, lanes, g, v, l, w, acc, gl, gw);
+    sample_backward_kernel<value_t, loc_t, V><<<blocks_for(warps * 32, kThreads), kThreads, 0,
+                                                stream>>>(n, lanes, g, v, l, w, acc, gl, gw);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
 }

@@ -24,11 +24,6 @@ using msda::Geometry;
 using msda::kBackward;
 using msda::kForward;
 
-// Items per parallel_for chunk: about GRAIN_SIZE multiply-adds.
-inline int64_t grain_for(int64_t work_per_item) {
-  return std::max<int64_t>(1, at::internal::GRAIN_SIZE / std::max<int64_t>(1, work_per_item));
-}
-
 template <typename value_t, typename loc_t>
 void forward_kernel(const Geometry& g, const value_t* value, const loc_t* loc, const loc_t* weight,
                     value_t* out) {

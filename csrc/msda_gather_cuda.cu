@@ -41,7 +41,6 @@ using msda::kBackward;
 using msda::kForward;
 
 constexpr int kThreads = 256;
-constexpr int64_t kMaxBlocks = int64_t(1) << 20;  // grid-stride loops cover the rest
 constexpr int64_t kSegment = 8;                   // most map cells per group (map-gradient pass)
 constexpr int64_t kSegmentWork = 128;             // samples a segment's group aims to visit
 constexpr int kVectors = 2;                       // 16-byte vectors per lane
@@ -49,12 +48,6 @@ constexpr int kVectors = 2;                       // 16-byte vectors per lane
 // Lanes per group for rows of `vectors` vectors, kVectors a lane (a row wider than 32 lanes'
 // worth is walked in chunks of lanes * kVectors vectors).
 int lanes_of(int64_t vectors) { return lanes_for((vectors + kVectors - 1) / kVectors); }
-
-// Blocks for `threads` threads.
-unsigned int blocks_for(int64_t threads) {
-  return static_cast<unsigned int>(
-      std::min<int64_t>(kMaxBlocks, std::max<int64_t>(1, (threads + kThreads - 1) / kThreads)));
-}
 
 template <typename value_t, int V>
 __device__ __forceinline__ void add_scaled(at::opmath_type<value_t> (&acc)[V],
@@ -323,8 +316,8 @@ at::Tensor msda_gather_cuda(const at::Tensor& value_in, c10::IntArrayRef shapes,
       with_vector_width<value_t>(g.D, {v, o}, [&](auto vec) {
         constexpr int V = decltype(vec)::value;
         const int lanes = lanes_of(g.D / V);
-        forward_kernel<value_t, scalar_t, V><<<blocks_for(g.B * g.Q * g.heads * lanes), kThreads,
-                                               0, stream>>>(
+        const unsigned int blocks = blocks_for(g.B * g.Q * g.heads * lanes, kThreads);
+        forward_kernel<value_t, scalar_t, V><<<blocks, kThreads, 0, stream>>>(
             g, lanes, v, loc.const_data_ptr<scalar_t>(), weight.const_data_ptr<scalar_t>(), o);
         C10_CUDA_KERNEL_LAUNCH_CHECK();
       });
@@ -360,8 +353,8 @@ void backward(const Geometry& g, const at::Tensor& grad_out, const at::Tensor& v
     const int64_t rows = g.B * g.Q * g.heads;
     if (samples > 0 && (gl || gw || gv)) {
       const int64_t warps = (rows + 32 / lanes - 1) / (32 / lanes);
-      sample_backward_kernel<value_t, loc_t, idx_t, V><<<blocks_for(warps * 32), kThreads, 0,
-                                                         stream>>>(
+      const unsigned int blocks = blocks_for(warps * 32, kThreads);
+      sample_backward_kernel<value_t, loc_t, idx_t, V><<<blocks, kThreads, 0, stream>>>(
           g, lanes, go, v, l, w, gl, gw, gv ? keys.mutable_data_ptr<idx_t>() : nullptr,
           gv ? index.mutable_data_ptr<idx_t>() : nullptr);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
@@ -379,8 +372,8 @@ void backward(const Geometry& g, const at::Tensor& grad_out, const at::Tensor& v
     sorted_keys.reset();
     const Segments sg = segments_of(g);
     if (sg.first[g.L] == 0) return;
-    map_backward_kernel<value_t, loc_t, idx_t, V><<<blocks_for(sg.first[g.L] * lanes), kThreads,
-                                                    0, stream>>>(
+    const unsigned int blocks = blocks_for(sg.first[g.L] * lanes, kThreads);
+    map_backward_kernel<value_t, loc_t, idx_t, V><<<blocks, kThreads, 0, stream>>>(
         g, sg, lanes, go, l, w, starts.const_data_ptr<idx_t>(), order.const_data_ptr<idx_t>(),
         gv);
     C10_CUDA_KERNEL_LAUNCH_CHECK();

@@ -1,9 +1,11 @@
 """UnO model layers against independent pure-PyTorch formulations."""
 
+import sys
+from pathlib import Path
+
 import torch
 import torch.nn.functional as F
 
-import uno_ext
 from uno.model.backbone import SqueezeExcitation
 from uno.model.decoder import ResidualFC
 from uno.model.dynamic_conv import DynamicConv2d
@@ -52,14 +54,21 @@ def test_residual_fc_starts_as_identity_and_learns(gen):
     torch.testing.assert_close(layer(x), expected)
 
 
+def projected(attn: MultiScaleDeformableAttention, query, value):
+    """The attention's sampling offsets [B, Q, h, L, P, 2] (pixels), weights [B, Q, h, L, P] and projected
+    value [B, N, h, d]."""
+    b, q, c = query.shape
+    h, lv, p = attn.heads, attn.levels, attn.points
+    offsets = attn.offsets(query).view(b, q, h, lv, p, 2)
+    weights = torch.softmax(attn.weights(query).view(b, q, h, lv * p), -1).view(b, q, h, lv, p)
+    return offsets, weights, attn.value_proj(value).view(b, value.shape[1], h, c // h)
+
+
 def reference_msda(attn: MultiScaleDeformableAttention, query, ref, value, shapes):
     """Deformable attention written per head and level with F.grid_sample (no folding, no native op)."""
     b, q, c = query.shape
-    h, lv, p = attn.heads, attn.levels, attn.points
-    d = c // h
-    offsets = attn.offsets(query).view(b, q, h, lv, p, 2)
-    weights = torch.softmax(attn.weights(query).view(b, q, h, lv * p), -1).view(b, q, h, lv, p)
-    value = attn.value_proj(value)
+    offsets, weights, value = projected(attn, query, value)
+    h, d = value.shape[2], value.shape[3]
     out = torch.zeros(b, q, h, d, dtype=query.dtype)
     start = 0
     for level, (rows, cols) in enumerate(shapes):
@@ -75,51 +84,44 @@ def reference_msda(attn: MultiScaleDeformableAttention, query, ref, value, shape
     return attn.out_proj(out.reshape(b, q, c))
 
 
-def test_msda_matches_a_per_head_reference(gen):
-    attn = MultiScaleDeformableAttention(channels=12, levels=3, heads=3, points=2).double()
+def random_attention(gen, channels, heads, points, shapes, queries):
+    """(attention, query, ref, value) in float64, its parameters drawn away from the structured init
+    (offsets of a few pixels: samples on and off every level, every path carrying weight)."""
+    attn = MultiScaleDeformableAttention(channels=channels, levels=len(shapes), heads=heads,
+                                         points=points).double()
     with torch.no_grad():
-        for p in attn.parameters():   # away from the structured init, so every path carries weight
+        for p in attn.parameters():
             p.copy_(torch.randn(p.shape, generator=gen, dtype=p.dtype))
-    shapes = [(8, 6), (4, 3), (2, 2)]
     tokens = sum(r * c for r, c in shapes)
-    value = torch.randn(2, tokens, 12, generator=gen, dtype=torch.float64)
-    query = torch.randn(2, 10, 12, generator=gen, dtype=torch.float64)
-    ref = torch.rand(10, 2, generator=gen, dtype=torch.float64)
+    value = torch.randn(2, tokens, channels, generator=gen, dtype=torch.float64)
+    query = torch.randn(2, queries, channels, generator=gen, dtype=torch.float64)
+    ref = torch.rand(queries, 2, generator=gen, dtype=torch.float64)
+    return attn, query, ref, value
+
+
+def test_msda_matches_a_per_head_reference(gen):
+    shapes = [(8, 6), (4, 3), (2, 2)]
+    attn, query, ref, value = random_attention(gen, 12, 3, 2, shapes, 10)
     torch.testing.assert_close(attn(query, ref, value, shapes), reference_msda(attn, query, ref, value, shapes))
 
 
 def per_level_msda(attn: MultiScaleDeformableAttention, query, ref, value, shapes):
     """The attention as it was before msda_gather: one deformable_gather per level, heads folded into
-    the batch."""
+    the batch (bench_msda.per_level_gather)."""
+    sys.path.insert(0, str(Path(__file__).parents[1] / "bench"))
+    from bench_msda import per_level_gather
+
     b, q, c = query.shape
-    h, lv, p = attn.heads, attn.levels, attn.points
-    d = c // h
-    offsets = attn.offsets(query).view(b, q, h, lv, p, 2)
-    weights = torch.softmax(attn.weights(query).view(b, q, h, lv * p), dim=-1).view(b, q, h, lv, p)
-    value = attn.value_proj(value).view(b, -1, h, d)
-    out, start = 0, 0
-    for level, (rows, cols) in enumerate(shapes):
-        level_value = value[:, start:start + rows * cols].reshape(b, rows, cols, h, d)
-        level_value = level_value.permute(0, 3, 1, 2, 4).reshape(b * h, rows, cols, d)
-        scale = torch.tensor([cols, rows], dtype=torch.float32)
-        loc = (ref * scale)[None, :, None, None, :] + offsets[:, :, :, level]
-        loc = loc.permute(0, 2, 1, 3, 4).reshape(b * h, q, p, 2).contiguous()
-        weight = weights[:, :, :, level].permute(0, 2, 1, 3).reshape(b * h, q, p).contiguous()
-        out = out + uno_ext.deformable_gather(level_value.contiguous(), loc, weight.to(loc.dtype))
-        start += rows * cols
-    return attn.out_proj(out.view(b, h, q, d).permute(0, 2, 1, 3).reshape(b, q, c))
+    offsets, weights, value = projected(attn, query, value)
+    pixels = torch.stack([ref * torch.tensor([cols, rows], dtype=ref.dtype) for rows, cols in shapes], 1)
+    loc = (pixels[None, :, None, :, None] + offsets).contiguous()                  # [B, Q, h, L, P, 2]
+    out = per_level_gather(value.contiguous(), shapes, loc, weights.to(loc.dtype).contiguous())
+    return attn.out_proj(out.reshape(b, q, c))
 
 
 def test_msda_output_and_gradients_equal_the_per_level_path(gen):
-    attn = MultiScaleDeformableAttention(channels=16, levels=3, heads=4, points=3).double()
-    with torch.no_grad():
-        for p in attn.parameters():   # offsets of a few pixels: samples on and off every level
-            p.copy_(torch.randn(p.shape, generator=gen, dtype=p.dtype))
     shapes = [(9, 11), (5, 6), (1, 2)]
-    tokens = sum(r * c for r, c in shapes)
-    value = torch.randn(2, tokens, 16, generator=gen, dtype=torch.float64)
-    query = torch.randn(2, 30, 16, generator=gen, dtype=torch.float64)
-    ref = torch.rand(30, 2, generator=gen, dtype=torch.float64)
+    attn, query, ref, value = random_attention(gen, 16, 4, 3, shapes, 30)
     grad = torch.randn(2, 30, 16, generator=gen, dtype=torch.float64)
     results = []
     for forward in (attn, lambda *args: per_level_msda(attn, *args)):

@@ -11,6 +11,7 @@ import torch.nn.functional as F
 
 import uno_ext
 from conftest import assert_strides_do_not_matter, cuda_only, strided_views
+from test_gather import assert_all_close  # the per-dtype tolerances of deformable_gather's tests
 from uno_ext import reference
 
 # (B, shapes, Q, heads, D, P): one-pixel levels, small odd sizes, D not a multiple of any vector
@@ -24,12 +25,6 @@ SIZES = [
     (1, [(3, 4), (2, 2)], 6, 2, 33, 2),
     (1, [(2, 3)], 5, 1, 300, 2),
 ]
-TOLERANCE = {
-    torch.float32: dict(atol=1e-5, rtol=1e-5),
-    torch.float64: dict(atol=1e-12, rtol=1e-12),
-    torch.bfloat16: dict(atol=2e-2, rtol=1e-2),
-    torch.float16: dict(atol=2e-3, rtol=2e-3),
-}
 
 
 def make_inputs(B=2, shapes=((5, 7), (3, 4)), Q=9, heads=3, D=5, P=2, dtype=torch.float32,
@@ -97,11 +92,6 @@ def output_and_grads(fn, value, shapes, loc, weight, grad_out):
     out = fn(leaves[0], shapes, leaves[1], leaves[2])
     out.backward(grad_out)
     return [out.detach()] + [t.grad for t in leaves]
-
-
-def assert_all_close(actual, expected, dtype):
-    for a, e in zip(actual, expected, strict=True):
-        torch.testing.assert_close(a.double(), e.double(), **TOLERANCE[dtype])
 
 
 def random_grad(value, loc, gen):

@@ -72,10 +72,8 @@ occ4d() {
 }
 free_space() { train free_space_rendering loss.mode=free_space_rendering; }
 depth_rendering() { train depth_rendering loss.mode=depth_rendering; }
-export_ckpt() {  # $1 source checkpoint, $2 name
-  "${UNO[@]}" weights --checkpoint "$1" --out "$CKPT/$2.pt" --bf16
-  "$PY" -c 'import sys; from uno.train import load_checkpoint; print(sys.argv[2], "step", load_checkpoint(sys.argv[1])["step"])' \
-    "$CKPT/$2.pt" "$2" | tee -a "$OUT/stages.txt"
+export_ckpt() {  # $1 source checkpoint, $2 name; uno weights' line (size, step) goes into stages.txt
+  "${UNO[@]}" weights --checkpoint "$1" --out "$CKPT/$2.pt" --bf16 | tee -a "$OUT/stages.txt"
 }
 
 case "$STAGE" in

@@ -1,6 +1,7 @@
 """Ray geometry shared by pseudo-labelling, the ray-objective training and the held-out evaluation; a window's
 future rays, those of the sweeps nearest given horizons, and seeded per-sweep picks."""
 
+import statistics
 from typing import Dict, Optional, Sequence
 
 import numpy as np
@@ -96,6 +97,4 @@ def pick_per_sweep(sweep: torch.Tensor, per_sweep: int, gen: np.random.Generator
 
 def sweep_period_s(dataset) -> float:
     """The sweep period (s) of a ``WindowDataset``: the median over its logs."""
-    import statistics
-
     return statistics.median(log.sweep_period_ns for log in dataset.logs) / 1e9

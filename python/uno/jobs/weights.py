@@ -14,7 +14,8 @@ import torch
 
 from uno.forecaster import training_window
 from uno.model.weights import read_header, save_weights
-from uno.train import load_checkpoint, load_model
+from uno.train import load_checkpoint
+from uno.train.build import model_of
 from uno.train.checkpoint import save_checkpoint
 from uno.train.config import TrainConfig, from_dict
 
@@ -24,7 +25,7 @@ def export_weights(checkpoint, out, notes: Mapping[str, str] = (), bf16: bool = 
     state = load_checkpoint(checkpoint)
     cfg = from_dict(TrainConfig, state["config"], "")
     window = training_window(cfg)
-    model = load_model(checkpoint)
+    model = model_of(state)
     provenance = {"source_checkpoint": str(checkpoint), "steps": str(state["step"]),
                   "train_config": json.dumps(state["config"]), **dict(notes)}
     path = save_weights(out, model, {"history": window.history, "interval_s": window.interval_s}, provenance,

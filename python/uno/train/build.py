@@ -129,8 +129,11 @@ def load_model(checkpoint: Union[str, Path], device: Union[str, torch.device] = 
     probabilities at queries [B, Q, 4] (x, y, z metres in the ego frame, t seconds after the newest
     history sweep) given the history points [P, 4].
     """
-    state = load_checkpoint(checkpoint)
-    cfg = from_dict(TrainConfig, state["config"], "")
-    model = build_model(cfg.model)
+    return model_of(load_checkpoint(checkpoint), device)
+
+
+def model_of(state: dict, device: Union[str, torch.device] = "cpu") -> torch.nn.Module:
+    """The model of a checkpoint already read (``load_checkpoint``), in eval mode on ``device``."""
+    model = build_model(from_dict(TrainConfig, state["config"], "").model)
     model.load_state_dict(state["model"])
     return model.to(device).eval()
