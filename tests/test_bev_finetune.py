@@ -35,10 +35,11 @@ def test_budgets_are_nested_fixed_by_the_seed_and_bounded():
 
 
 def test_shipped_configs_and_bad_values():
-    for name in ("small", "paper"):
+    for name in ("small", "medium", "paper"):
         cfg = load_finetune_config(name)
         assert cfg.model.preset == name and cfg.bev.classes == ["vehicle"]
-    assert load_finetune_config("paper").bev.region == 40.0  # the paper's 80 m x 80 m
+    for name in ("medium", "paper"):  # the paper's 80 m x 80 m, on its main evaluation grid
+        assert load_finetune_config(name).bev.region == 40.0 and load_finetune_config(name).bev.eval_grid == "main"
     with pytest.raises(ValueError, match="bev.head"):
         load_finetune_config("small", ["bev.head=mp4"])
     with pytest.raises(ValueError, match="trains from scratch"):
@@ -232,6 +233,10 @@ def test_results_report_collects_runs_into_tables_and_the_figure(tmp_path):
     assert (tmp_path / "fig3_bev_map.png").stat().st_size > 10_000
     with pytest.raises(FileNotFoundError, match="pretrain uno"):
         main(["finetune", "uno", "--out", str(tmp_path)])
+    with pytest.raises(FileNotFoundError, match="pretrain dr"):  # one pre-training's ablation run alone
+        main(["ablation", "dr", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit):
+        main(["ablation", "uno_frozen", "--out", str(tmp_path)])
 
 
 def test_results_next_walks_the_plan_in_order(tmp_path, monkeypatch):

@@ -4,7 +4,7 @@ frozen on 100 frames as the paper does), in stages that each fit one call of a f
 
     python -m uno.jobs.bev_results pretrain uno        --out OUT   # also: unbalanced, fsr, dr
     python -m uno.jobs.bev_results finetune uno        --out OUT   # also: uno_frozen, implicito, mp3
-    python -m uno.jobs.bev_results ablation            --out OUT
+    python -m uno.jobs.bev_results ablation            --out OUT   # or one: ablation unbalanced | fsr | dr
     python -m uno.jobs.bev_results report              --out OUT   # CPU: tables, PNG, JSON
     python -m uno.jobs.bev_results next --out OUT --minutes 7     # or: the next unfinished stages, in order
 
@@ -171,8 +171,9 @@ def report(out: Path) -> Dict:
 
 
 def _jobs(stage: str, method: Optional[str], out: Path, budgets: Sequence[str]) -> List[tuple]:
-    if stage == "ablation":
-        return [(_ablation_run(out, m), _pretrained(out, m), "bev", True, ABLATION_BUDGET) for m in PRETRAIN]
+    if stage == "ablation":  # all pre-training procedures, or the one named (runs in parallel processes)
+        return [(_ablation_run(out, m), _pretrained(out, m), "bev", True, ABLATION_BUDGET)
+                for m in ([method] if method else PRETRAIN)]
     _, head, frozen = FINETUNE[method]
     checkpoint = _pretrained(out, "uno") if head == "bev" else None
     return [(out / "runs" / method / b, checkpoint, head, frozen, b) for b in budgets]
@@ -236,7 +237,8 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("stage", choices=("next", "pretrain", "finetune", "ablation", "report"))
     p.add_argument("method", nargs="?", help="pretrain: uno | unbalanced | fsr | dr; finetune: uno | "
-                                             "uno_frozen | implicito | mp3")
+                                             "uno_frozen | implicito | mp3; ablation (optional): one "
+                                             "pre-training procedure")
     p.add_argument("--out", required=True, help="results folder")
     p.add_argument("--pretrain-config", default="small", help="world-model config of `uno train` (pretrain)")
     p.add_argument("--pretrain-override", action="append", default=[], metavar="KEY=VALUE")
@@ -257,6 +259,8 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     choices = {"pretrain": PRETRAIN, "finetune": FINETUNE}.get(a.stage)
     if choices is not None and a.method not in choices:
         p.error(f"{a.stage} needs a method: one of {sorted(choices)}")
+    if a.stage == "ablation" and a.method is not None and a.method not in PRETRAIN:
+        p.error(f"ablation's method must be one of {sorted(PRETRAIN)}, got {a.method!r}")
     run_stage(a.stage, a.method, a, out, deadline, datasets)
 
 
