@@ -187,6 +187,13 @@ __global__ void __launch_bounds__(kWarp* kWarpsPerBlock)
   if (lane == 0) out[ray] = sample_depth(step, hit);
 }
 
+// Depth of sample i of a row of `samples`, 0 for the padding past the row's end (occupancy: the
+// fill 0): there i * step may overflow to inf (a step near the float32 maximum), and inf * 0 is NaN.
+template <typename T>
+__device__ __forceinline__ T row_depth(T step, int64_t i, int64_t samples) {
+  return i < samples ? sample_depth(step, i) : T(0);
+}
+
 template <typename T, bool kAligned>
 __global__ void __launch_bounds__(kWarp* kWarpsPerBlock)
     expected_kernel(const T* __restrict__ occ, T* __restrict__ out, int64_t rays, int64_t samples,
@@ -202,7 +209,7 @@ __global__ void __launch_bounds__(kWarp* kWarpsPerBlock)
     T local = 1, partial = 0;  // relative to the transmittance at the lane's first sample
 #pragma unroll
     for (int v = 0; v < kVec<T>; ++v) {
-      partial += sample_depth(step, first + v) * local * o.v[v];
+      partial += row_depth(step, first + v, samples) * local * o.v[v];
       local *= T(1) - o.v[v];
     }
     depth += chunk_prefix(local, carry, lane, scan) * partial;
@@ -283,12 +290,12 @@ __global__ void __launch_bounds__(kWarp* kWarpsPerBlock)
     Affine<T> lane_map{T(0), T(1)};
 #pragma unroll
     for (int v = kVec<T> - 1; v >= 0; --v)
-      lane_map = compose(expected_map(o.v[v], sample_depth(step, first + v)), lane_map);
+      lane_map = compose(expected_map(o.v[v], row_depth(step, first + v, samples)), lane_map);
     T a_next = chunk_suffix(lane_map, a_carry, lane);
     Pack<T> out;
 #pragma unroll
     for (int v = kVec<T> - 1; v >= 0; --v) {
-      const T depth = sample_depth(step, first + v);
+      const T depth = row_depth(step, first + v, samples);
       out.v[v] = expected_grad(g, transmittance[v], depth, a_next);
       a_next = expected_map(o.v[v], depth)(a_next);
     }

@@ -65,9 +65,20 @@ def strided_views(t: torch.Tensor) -> dict:
     return {k: v for k, v in views.items() if not v.is_contiguous()}
 
 
-def assert_strides_do_not_matter(fn, inputs: dict, grad_out: torch.Tensor, name: str, layout: str):
+def assert_same_result(got: torch.Tensor, expected: torch.Tensor, exact: bool = True) -> None:
+    """Bitwise equal, or (``exact=False``: a kernel that sums with float atomics, in no fixed order)
+    equal to float32 rounding."""
+    if exact:
+        assert torch.equal(got, expected)
+    else:
+        torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
+
+
+def assert_strides_do_not_matter(fn, inputs: dict, grad_out: torch.Tensor, name: str, layout: str,
+                                 exact: bool = True):
     """``out = fn(**inputs)`` and the gradients of every tensor input for the upstream ``grad_out``
-    are bitwise the same when ``inputs[name]`` is replaced by its ``strided_views`` ``layout``."""
+    are the same (``assert_same_result``) when ``inputs[name]`` is replaced by its ``strided_views``
+    ``layout``."""
     def run(args):
         leaves = {k: t.detach().requires_grad_() if torch.is_tensor(t) else t  # strides kept
                   for k, t in args.items()}
@@ -78,4 +89,4 @@ def assert_strides_do_not_matter(fn, inputs: dict, grad_out: torch.Tensor, name:
     strided = {**inputs, name: strided_views(inputs[name])[layout]}
     assert not strided[name].is_contiguous()
     for got, expected in zip(run(strided), run(inputs), strict=True):
-        assert torch.equal(got, expected)
+        assert_same_result(got, expected, exact)

@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 
 import uno_ext
-from conftest import assert_strides_do_not_matter, cuda_only, strided_views
+from conftest import assert_same_result, assert_strides_do_not_matter, cuda_only, strided_views
 from uno_ext import reference
 
 # (B, H, W, C, Q, K): a single pixel, small odd sizes, C not a multiple of any vector width,
@@ -403,8 +403,14 @@ def test_backward_rejects_bad_grad_out(gen):
             backward(bad, value, loc, weight, [True, True, True])
 
 
-# Strided inputs: the kernels read a contiguous copy, so every layout gives the same bits.
+# Strided inputs: the kernels read a contiguous copy, so every layout gives the same bits, except
+# where the CUDA backward of narrow rows (the input order) sums grad_value with atomics in no fixed
+# order: there the same values to float32 rounding.
 LAYOUTS = ["transposed", "sliced", "offset"]
+
+
+def exact_order(device, C: int) -> bool:
+    return device.type == "cpu" or C * 4 >= 256  # kCellOrderBytes of float32 rows: the cell order
 
 
 @pytest.mark.parametrize("layout", LAYOUTS)
@@ -414,7 +420,7 @@ def test_a_strided_input_gives_the_contiguous_result_and_gradients(device, gen, 
     value, loc, weight = make_inputs(C=C, device=device, gen=gen)
     inputs = dict(value=value, loc=loc, weight=weight)
     assert_strides_do_not_matter(uno_ext.deformable_gather, inputs, random_grad(value, loc, gen),
-                                 name, layout)
+                                 name, layout, exact=exact_order(value.device, C))
 
 
 @pytest.mark.parametrize("layout", LAYOUTS)
@@ -427,7 +433,8 @@ def test_backward_of_strided_arguments_equals_the_contiguous_one(device, gen, la
     backward = torch.ops.uno.deformable_gather_backward
     expected = backward(*args, [True, True, True])
     for g, e in zip(backward(*strided, [True, True, True]), expected, strict=True):
-        assert g.is_contiguous() and torch.equal(g, e)
+        assert g.is_contiguous()
+        assert_same_result(g, e, exact=exact_order(value.device, C))
 
 
 # Devices: a tensor alone on another device (meta, which every machine has) is named by every

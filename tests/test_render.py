@@ -339,6 +339,12 @@ def test_largest_float32_steps_give_finite_depths(device):
     big = uno_ext.render_depth(occ.double(), 1e300, "expected").cpu()
     torch.testing.assert_close(big, torch.tensor([0.0, 1e300 * 0.5 + 2e300 * 0.25],
                                                  dtype=torch.float64), rtol=1e-12, atol=0)
+    # dE/do_i = T_i (d_i - A_i), A_i the expected depth behind sample i, by hand: row 0 (empty)
+    # T = 1, A = 0, so d_i; row 1: T = (1, 1, 0.5, 0.25), A = (1e38, 1e38, 0, 0). The CUDA kernel
+    # pads a row to whole chunks, where i * step overflows: the padding must not reach the sums.
+    grad_occ = torch.ops.uno.render_depth_backward(torch.ones(2, device=device), occ, step, "expected").cpu()
+    want_grad = torch.tensor([[0.0, 1e38, 2e38, 3e38], [-1e38, 0.0, 1e38, 0.25 * 3e38]])
+    torch.testing.assert_close(grad_occ, want_grad, rtol=1e-6, atol=0)
 
 
 @pytest.mark.parametrize("name, value", [("step", "0.1"), ("step", None), ("step", [0.1]),

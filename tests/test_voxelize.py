@@ -10,7 +10,7 @@ import torch
 import uno_ext
 from uno_ext import reference
 
-from conftest import cuda_only, strided_views
+from conftest import assert_same_result, cuda_only, strided_views
 
 GRID_2D = dict(lower=[-3.0, -2.0], voxel_size=[0.5, 0.25], shape=[13, 9])
 GRID_3D = dict(lower=[-3.0, -2.0, -1.0], voxel_size=[0.5, 0.25, 0.5], shape=[13, 9, 5])
@@ -218,7 +218,8 @@ def test_opcheck(device, gen):
                           (grad_grid, cell, torch.float32))
 
 
-# Strided inputs: the kernels read a contiguous copy, so every layout gives the same bits.
+# Strided inputs: the kernels read a contiguous copy, so every layout gives the same bits (on CUDA a
+# float32 grid is summed with atomics in no fixed order: the same values to float32 rounding).
 @pytest.mark.parametrize("name", ["coords", "feats", "batch"])
 @pytest.mark.parametrize("out_dtype", [None, torch.bfloat16])  # on CUDA: atomics, cell-sorted sums
 def test_a_strided_input_gives_the_contiguous_result_and_gradient(device, gen, name, out_dtype):
@@ -234,9 +235,10 @@ def test_a_strided_input_gives_the_contiguous_result_and_gradient(device, gen, n
     expected = run(inputs)
     views = strided_views(inputs[name])
     assert views
+    exact = device == "cpu" or out_dtype == torch.bfloat16  # bf16: cell-sorted sums
     for layout, view in views.items():
         for got, want in zip(run({**inputs, name: view}), expected, strict=True):
-            assert torch.equal(got, want), layout
+            assert_same_result(got, want, exact)
 
 
 def test_backward_of_strided_arguments_equals_the_contiguous_one(device, gen):

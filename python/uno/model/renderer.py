@@ -175,7 +175,8 @@ def render_rays(model, head: RenderHead, z: torch.Tensor, origins: torch.Tensor,
 
     Needs only the rays' origins [R, 3], unit directions [R, 3] and times [R]; memory is bounded by the
     chunk (chunk_rays * N_r decoder queries), whatever R is. Runs under ``torch.inference_mode`` and, on
-    CUDA, bf16 autocast.
+    CUDA, bf16 autocast. The head regresses depth without bounds (trained with L1); its read-out is clamped
+    to the samples' reach [0, ``max_depth``], so a poorly trained head never reports a negative depth.
     """
     chunk = head.cfg.chunk_rays
     out = torch.empty(origins.shape[0], device=origins.device)
@@ -183,7 +184,7 @@ def render_rays(model, head: RenderHead, z: torch.Tensor, origins: torch.Tensor,
         for r0 in tqdm(range(0, origins.shape[0], chunk), desc="render", unit="chunk", disable=not progress):
             sl = slice(r0, r0 + chunk)
             logits, inside = logits_along_rays(model, z, origins[sl], directions[sl], times[sl], head.cfg)
-            out[sl] = head(logits, inside).float()
+            out[sl] = head(logits, inside).float().clamp_(0.0, head.cfg.max_depth)
     return out
 
 
