@@ -92,21 +92,22 @@ def nearest_neighbors(query: torch.Tensor, ref: torch.Tensor, backend: Optional[
 
     Args:
         query: [N, D] points; ref: [M, D] points (same device), D >= 1, M >= 1.
-        backend: ``"kdtree"`` (scipy, CPU), ``"tiled"`` (torch, any device) or None: kdtree for CPU
-            tensors, tiled otherwise.
+        backend: ``"kdtree"`` (scipy's cKDTree on the CPU, all cores; the default for any device: a
+            sweep's clouds are at most ~1e5 points, O(N log M) beats the O(N M) tiles even on a GPU, where
+            the tiles cost 0.24 s per CD of ~1e4 points, bench/RESULTS.md) or ``"tiled"`` (torch, exact
+            brute force on the tensors' device).
     Returns:
         (squared distance [N] in the query's dtype and device, index [N] int64 into ``ref``).
     """
     if query.device != ref.device:
         raise ValueError(f"argument 'ref' must be on the device of 'query' ({query.device}), got {ref.device}")
-    if backend is None:
-        backend = "kdtree" if query.device.type == "cpu" else "tiled"
+    backend = backend or "kdtree"
     if backend == "tiled":
         return _nearest_tiled(query, ref.to(query.dtype), tile_elements)
     if backend != "kdtree":
         raise ValueError(f"argument 'backend' must be 'kdtree', 'tiled' or None, got {backend!r}")
     q = query.detach().cpu().double().numpy()
-    dist, idx = cKDTree(ref.detach().cpu().double().numpy()).query(q, k=1)
+    dist, idx = cKDTree(ref.detach().cpu().double().numpy()).query(q, k=1, workers=-1)
     return (torch.from_numpy(np.square(dist)).to(query.dtype).to(query.device),
             torch.from_numpy(idx.astype(np.int64)).to(query.device))
 
@@ -254,8 +255,10 @@ def ray_errors_4docc(origins: torch.Tensor, directions: torch.Tensor, gt_depth: 
         raise ValueError(f"arguments 'origins' {tuple(origins.shape)}, 'directions' {tuple(directions.shape)}, "
                          f"'gt_depth' {tuple(gt_depth.shape)} and 'pred_depth' {tuple(pred_depth.shape)} "
                          f"must describe the same rays")
-    if not (pred_depth >= 0).all():
-        raise ValueError("argument 'pred_depth' must be >= 0 and finite")
+    bad = ~(torch.isfinite(pred_depth) & (pred_depth >= 0))
+    if bad.any():
+        raise ValueError(f"argument 'pred_depth' must be >= 0 and finite, got {int(bad.sum())} of "
+                         f"{pred_depth.numel()} that are not (e.g. {pred_depth[bad][0].item()})")
     keep = gt_depth.double() > NEAR_SENSOR
     count = int(keep.sum())
     if count == 0:

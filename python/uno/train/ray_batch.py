@@ -28,24 +28,26 @@ class RayObjectiveBatch:
     def __call__(self, samples: list, seeds: list, device: torch.device):
         from uno.data import collate_windows
 
+        # The rays' geometry is worked out on ``device``: a window has ~4e5 rays, and CPU tensor ops on them in
+        # the main process of several side-by-side trainings (each with intra-op threads) starve the GPU.
         picked = []
         for sample, seed in zip(samples, seeds):
             where = f"training window {sample['meta'].get('index', '?')}"
-            rays = horizon_rays(sample, "cpu", self.horizons, self.period_s, where)
+            rays = horizon_rays(sample, device, self.horizons, self.period_s, where)
             pick = pick_per_sweep(rays["sweep"], self.renderer.rays_per_sweep, np.random.default_rng(int(seed)))
             picked.append({k: rays[k][pick] for k in ("origins", "directions", "times", "depth")})
         count = max(len(p["depth"]) for p in picked)
         queries, depths = [], []
         for p in picked:
-            cycle = torch.arange(count) % len(p["depth"])
+            cycle = torch.arange(count, device=device) % len(p["depth"])
             queries.append(ray_queries(p["origins"][cycle], p["directions"][cycle], p["times"][cycle],
                                        self.renderer))
             depths.append(p["depth"][cycle])
         queries = torch.stack(queries)                                              # [B, R, N, 4]
         batch = collate_windows(samples)
         inputs = {"points": batch["points"].to(device), "points_batch": batch["points_batch"].to(device),
-                  "batch_size": batch["batch_size"], "queries": queries.flatten(1, 2).to(device)}
-        labels = {"inside": in_roi(queries, *self.roi).to(device), "depth": torch.stack(depths).to(device)}
+                  "batch_size": batch["batch_size"], "queries": queries.flatten(1, 2)}
+        labels = {"inside": in_roi(queries, *self.roi), "depth": torch.stack(depths)}
         return inputs, labels
 
 
