@@ -18,7 +18,9 @@
 # Every stage first installs the package (CUDA build, or WHEEL=path a wheel built before) and renders the
 # synthetic logs once into the config's cache_dir. A training is stopped after LIMIT seconds (default 330);
 # its last checkpoint (every 250 steps) is exported all the same, and stages.txt records the step reached;
-# the same stage run again on the same OUT goes on from there (uno train --resume).
+# the same stage run again on the same OUT goes on from there (uno train --resume). A model whose OUT/ckpt/X.pt
+# already exists (carried in from an earlier call) is not trained again; E and R score the models whose
+# checkpoints exist and name the missing ones.
 # EXTRA adds config overrides to every stage (the same for all four world models); EVAL_ARGS adds uno eval
 # options to E (quick options are named in the tables' header); CONFIG (default medium) names the config
 # (CONFIG=small with a tiny EXTRA is a CPU smoke test of this script); INSTALL=0 skips the install.
@@ -59,21 +61,35 @@ together() {  # commands at once; fails if one fails, except for a stop at the t
     elif [ "$rc" != 0 ]; then return "$rc"; fi
   done
 }
+exported() {  # $1 checkpoint name: its evaluation checkpoint exists (carried in), so its training is skipped
+  if [ -f "$CKPT/$1.pt" ]; then echo "$CKPT/$1.pt exists: not trained again (remove it to retrain)"; return 0; fi
+  return 1
+}
 train() {  # $1: run folder name, then overrides
   local name=$1; shift
+  exported "$name" && return 0
   timeout --signal=TERM "$LIMIT" "${UNO[@]}" train --config "$CONFIG" --out "$OUT/$name" --resume run.progress=false \
     "$@" "${EXTRA_ARGS[@]}"
 }
 uno_model() { train uno; }
 unbalanced() { train unbalanced loss.mode=unbalanced; }
 occ4d() {
+  exported 4docc && return 0
   timeout --signal=TERM "$LIMIT" "${UNO[@]}" train --config "${OCC4D_CONFIG:-4docc_medium}" --out "$OUT/4docc" --resume \
     run.progress=false "${EXTRA_ARGS[@]}"
 }
 free_space() { train free_space_rendering loss.mode=free_space_rendering; }
 depth_rendering() { train depth_rendering loss.mode=depth_rendering; }
 export_ckpt() {  # $1 source checkpoint, $2 name; uno weights' line (size, step) goes into stages.txt
+  if [ ! -f "$1" ] && [ -f "$CKPT/$2.pt" ]; then return 0; fi  # carried in, not trained here
+  if [ ! -f "$1" ]; then  # a training stopped at LIMIT before its first checkpoint: say so, export the others
+    echo "no checkpoint $1 yet (stopped before its first checkpoint): run stage $STAGE again" | tee -a "$OUT/stages.txt"
+    return 0
+  fi
   "${UNO[@]}" weights --checkpoint "$1" --out "$CKPT/$2.pt" --bf16 | tee -a "$OUT/stages.txt"
+}
+with_ckpt() {  # $1 flag, $2 checkpoint name: "$1 $CKPT/$2.pt" when that checkpoint exists, else a note on stderr
+  if [ -f "$CKPT/$2.pt" ]; then printf '%s\n%s\n' "$1" "$CKPT/$2.pt"; else echo "stage $STAGE: $CKPT/$2.pt missing, left out" >&2; fi
 }
 
 case "$STAGE" in
@@ -86,16 +102,20 @@ case "$STAGE" in
     export_ckpt "$OUT/free_space_rendering/checkpoint.pt" free_space_rendering
     export_ckpt "$OUT/depth_rendering/checkpoint.pt" depth_rendering
     export_ckpt "$OUT/4docc/checkpoint.pt" 4docc ;;
-  R)
-    models=(--checkpoint "UnO=$CKPT/uno.pt" --checkpoint "Unbalanced UnO=$CKPT/unbalanced.pt"
-            --checkpoint "Free-Space-Rendering=$CKPT/free_space_rendering.pt"
-            --checkpoint "Depth-Rendering=$CKPT/depth_rendering.pt")
-    if [ -f "$CKPT/4docc.pt" ]; then models+=(--checkpoint "4D-Occ=$CKPT/4docc.pt"); fi
+  R)  # every world model whose checkpoint exists (the missing ones are named)
+    models=()
+    for pair in "UnO=uno" "Unbalanced UnO=unbalanced" "Free-Space-Rendering=free_space_rendering" \
+                "Depth-Rendering=depth_rendering" "4D-Occ=4docc"; do
+      label=${pair%%=*}; name=${pair#*=}
+      if [ -f "$CKPT/$name.pt" ]; then models+=(--checkpoint "$label=$CKPT/$name.pt")
+      else echo "stage R: $CKPT/$name.pt missing, $label left out"; fi
+    done
     "${UNO[@]}" eval-recall "${models[@]}" --out "$OUT/recall" ${RECALL_ARGS:-} 2>&1 | tee -a "$OUT/R.log" ;;
-  E)
+  E)  # UnO and every baseline whose checkpoint exists (the missing ones are named in the tables)
     mkdir -p "$OUT/eval"
-    "${UNO[@]}" eval --checkpoint "$CKPT/uno.pt" --out "$OUT/eval" --unbalanced "$CKPT/unbalanced.pt" \
-      --free-space "$CKPT/free_space_rendering.pt" --depth-rendering "$CKPT/depth_rendering.pt" \
+    mapfile -t baselines < <(with_ckpt --unbalanced unbalanced; with_ckpt --free-space free_space_rendering
+                             with_ckpt --depth-rendering depth_rendering)
+    "${UNO[@]}" eval --checkpoint "$CKPT/uno.pt" --out "$OUT/eval" "${baselines[@]}" \
       "${EVAL_OPTIONS[@]}" run.progress=false "${EXTRA_ARGS[@]}" 2>&1 | tee -a "$OUT/E.log" ;;
   *)
     echo "unknown stage $STAGE (AB, CD, E, R)"; exit 2 ;;
