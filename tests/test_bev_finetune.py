@@ -184,6 +184,22 @@ def test_finetune_then_eval_bev_end_to_end(tmp_path, uno_checkpoint, capsys):
     assert "is a BEV fine-tuning checkpoint" in capsys.readouterr().err
 
 
+def test_shipped_weights_are_a_starting_point_for_fine_tuning():
+    from safetensors.torch import load_file
+
+    from uno.model.weights import resolve
+    from uno.train.finetune import default_config_name, pretrained_uno
+
+    assert default_config_name("uno_small", None) == "small"
+    uno = pretrained_uno("uno_small", load_finetune_config("small"))
+    stored = load_file(str(resolve("uno_small")))  # bf16 on disk, float32 in the model
+    name = next(k for k, v in stored.items() if v.is_floating_point() and v.numel() > 100)
+    assert torch.equal(uno.state_dict()[name], stored[name].float())
+    with pytest.raises(ValueError, match="weights 'uno_small' hold a 'small' model, but this run's model is preset "
+                                         "'paper'"):
+        pretrained_uno("uno_small", load_finetune_config("paper"))
+
+
 def test_bad_inputs_get_one_clear_error_each(tmp_path, uno_checkpoint):
     with pytest.raises(ValueError, match=r"model.preset = 'small', but this run has 'paper'"):
         run_finetune(str(uno_checkpoint), "paper", ["bev.labels=1", f"run.out_dir={tmp_path}"])

@@ -163,7 +163,8 @@ def evaluate(args: argparse.Namespace) -> None:
 
 
 def _finetune_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", help="the UnO checkpoint to fine-tune (uno train); not for --head implicito/mp3")
+    p.add_argument("--checkpoint", help="the UnO to fine-tune: a uno train checkpoint, a .safetensors weights file "
+                                        "or the name of shipped weights (uno_small); not for --head implicito/mp3")
     p.add_argument("--labels", required=True, help="label budget: number of labelled frames, or 'all'")
     p.add_argument("--out", required=True, help="output folder (sets run.out_dir)")
     p.add_argument("--frozen", action="store_true", help="freeze the LiDAR encoder (the paper's 'UnO frozen')")
@@ -180,7 +181,7 @@ def finetune(args: argparse.Namespace) -> None:
     from uno.train.finetune import finetune_overrides, run_finetune
 
     if args.checkpoint:
-        _existing(args.checkpoint, "checkpoint")
+        _checkpoint(args.checkpoint)
     try:
         overrides = finetune_overrides(args.out, args.labels, args.frozen, args.head) + list(args.overrides)
     except ValueError as e:

@@ -350,12 +350,7 @@ def build_finetune(cfg: FinetuneConfig, checkpoint: Optional[str] = None, dist_i
     if cfg.bev.head == "bev":
         if not checkpoint:
             raise ValueError("head 'bev' fine-tunes a pre-trained UnO: give --checkpoint <uno train checkpoint>")
-        pre = load_checkpoint(checkpoint)["config"]
-        if "bev" in pre:
-            raise ValueError(f"checkpoint '{checkpoint}' is a BEV fine-tuning checkpoint; give a UnO (world "
-                             f"model) checkpoint of `uno train`")
-        _check_matches(cfg, pre, checkpoint, ("model.preset", "model.overrides"))
-        uno = load_model(checkpoint)
+        uno = pretrained_uno(checkpoint, cfg)
     elif checkpoint:
         raise ValueError(f"head {cfg.bev.head!r} trains from scratch; --checkpoint is only for head 'bev'")
 
@@ -378,6 +373,32 @@ def build_finetune(cfg: FinetuneConfig, checkpoint: Optional[str] = None, dist_i
     trainer = Trainer(cfg, model, train, BevQueryBatch(cfg.bev, len(names)), dist_info=dist_info, resume=resume,
                       validator=stopper)
     return trainer, stopper, names, chosen
+
+
+def is_weights_file(checkpoint: str) -> bool:
+    """A ``.safetensors`` weights file (``uno weights``) or the name of shipped weights, not a checkpoint."""
+    from uno.model.weights import shipped_names
+
+    return str(checkpoint).endswith(".safetensors") or str(checkpoint) in shipped_names()
+
+
+def pretrained_uno(checkpoint: str, cfg: FinetuneConfig) -> torch.nn.Module:
+    """The UnO that head ``bev`` fine-tunes: of a ``uno train`` checkpoint (its ``model`` section must be the
+    config's) or of a weights file / shipped name (its model config must be the config's preset's)."""
+    if is_weights_file(checkpoint):
+        from uno.model.weights import load_weights, resolve
+
+        uno, header = load_weights(resolve(checkpoint))
+        if header["model_config"] != model_config(cfg.model):
+            raise ValueError(f"weights '{checkpoint}' hold a {header['preset']!r} model, but this run's model is "
+                             f"preset {cfg.model.preset!r} with overrides {cfg.model.overrides}")
+        return uno
+    pre = load_checkpoint(checkpoint)["config"]
+    if "bev" in pre:
+        raise ValueError(f"checkpoint '{checkpoint}' is a BEV fine-tuning checkpoint; give a UnO (world "
+                         f"model) checkpoint of `uno train`")
+    _check_matches(cfg, pre, checkpoint, ("model.preset", "model.overrides"))
+    return load_model(checkpoint)
 
 
 def cached_dataset(cache: Optional[dict], section: DataSection, seed: int):
@@ -417,7 +438,12 @@ def finetune_overrides(out: Optional[str], labels: Optional[str], frozen: bool, 
 def default_config_name(checkpoint: Optional[str], head: Optional[str]) -> str:
     """The shipped fine-tuning config named after the checkpoint's model preset (``small`` without one)."""
     if checkpoint and (head or "bev") == "bev":
-        preset = load_checkpoint(checkpoint)["config"]["model"]["preset"]
+        if is_weights_file(checkpoint):
+            from uno.model.weights import read_header, resolve
+
+            preset = read_header(resolve(checkpoint))["preset"]
+        else:
+            preset = load_checkpoint(checkpoint)["config"]["model"]["preset"]
         if preset not in finetune_config_names():
             raise ValueError(f"no shipped fine-tuning config for model preset {preset!r} (have "
                              f"{finetune_config_names()}); give --config")
