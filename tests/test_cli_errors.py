@@ -46,7 +46,7 @@ CASES = [
     (["eval", "--checkpoint", "{weights}", "--renderer", "huge"], 2, "uno eval", "invalid choice: 'huge'"),
     (["finetune", "--labels", "10"], 2, "uno finetune", "the following arguments are required: --out"),
     (["finetune", "--checkpoint", "{missing}", "--labels", "10", "--out", "{root}/ft"], 2, "uno finetune",
-     "does not exist"),
+     "is neither a file nor the name of shipped weights"),
     (["finetune", "--labels", "many", "--out", "{root}/ft", "--head", "mp3"], 2, "uno finetune",
      "argument '--labels' must be a positive number"),
     (["eval-bev", "--checkpoint", "{missing}"], 2, "uno eval-bev", "does not exist"),

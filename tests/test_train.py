@@ -44,7 +44,7 @@ def test_overrides_set_nested_keys_with_yaml_types():
 
 def test_config_from_a_yaml_path(tmp_path):
     path = tmp_path / "mine.yaml"
-    path.write_text("optim:\n  total_steps: 77\nrun:\n  seed: 5\n")
+    path.write_text("optim:\n  total_steps: 77\n  warmup_steps: 7\nrun:\n  seed: 5\n")
     cfg = load_config(path, ["run.seed=6"])
     assert (cfg.optim.total_steps, cfg.run.seed, cfg.optim.lr) == (77, 6, 8e-4)
 
@@ -105,10 +105,11 @@ def test_scheduler_drives_adamw_through_the_schedule():
     assert seen[1200] == pytest.approx(cosine_1200, rel=1e-9)
 
 
-def test_scheduler_rejects_warmup_longer_than_the_run():
-    opt = make_optimizer(torch.nn.Linear(2, 1), PAPER)
-    with pytest.raises(ValueError, match="optim.warmup_steps"):
-        make_scheduler(opt, OptimSection(warmup_steps=10, total_steps=10))
+def test_config_rejects_warmup_longer_than_the_run_when_read():
+    with pytest.raises(ValueError, match=r"optim.warmup_steps must be in \[0, optim.total_steps\), got 10 and 10"):
+        OptimSection(warmup_steps=10, total_steps=10)
+    with pytest.raises(ValueError, match="got 22 and 20"):  # before any synthetic log is built
+        load_config("small", ["optim.total_steps=20"])
 
 
 # --- objective ------------------------------------------------------------------------------

@@ -65,6 +65,11 @@ class OptimSection:
     # way no checkpoint holds non-finite weights (uno.train.nonfinite).
     nonfinite: str = "stop"
 
+    def __post_init__(self):  # checked when the config is read, before any data is built
+        if not 0 <= self.warmup_steps < self.total_steps:
+            raise ValueError(f"optim.warmup_steps must be in [0, optim.total_steps), got "
+                             f"{self.warmup_steps} and {self.total_steps}")
+
 
 @dataclass
 class RunSection:

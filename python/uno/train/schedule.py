@@ -29,7 +29,4 @@ def make_optimizer(model: torch.nn.Module, cfg: OptimSection) -> torch.optim.Ada
 def make_scheduler(optimizer: torch.optim.Optimizer,
                    cfg: OptimSection) -> torch.optim.lr_scheduler.LambdaLR:
     """A ``LambdaLR`` whose learning rate at step s is ``lr_at(s, cfg)``; call ``step()`` after each update."""
-    if not 0 <= cfg.warmup_steps < cfg.total_steps:
-        raise ValueError(f"optim.warmup_steps must be in [0, optim.total_steps), got "
-                         f"{cfg.warmup_steps} and {cfg.total_steps}")
     return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: lr_at(step, cfg) / cfg.lr)
