@@ -88,8 +88,10 @@ export_ckpt() {  # $1 source checkpoint, $2 name; uno weights' line (size, step)
   fi
   "${UNO[@]}" weights --checkpoint "$1" --out "$CKPT/$2.pt" --bf16 | tee -a "$OUT/stages.txt"
 }
-with_ckpt() {  # $1 flag, $2 checkpoint name: "$1 $CKPT/$2.pt" when that checkpoint exists, else a note on stderr
-  if [ -f "$CKPT/$2.pt" ]; then printf '%s\n%s\n' "$1" "$CKPT/$2.pt"; else echo "stage $STAGE: $CKPT/$2.pt missing, left out" >&2; fi
+have() {  # $1 checkpoint name, $2 its method: OUT/ckpt/$1.pt exists; else the stage says it leaves $2 out
+  [ -f "$CKPT/$1.pt" ] && return 0
+  echo "stage $STAGE: $CKPT/$1.pt missing, $2 left out"
+  return 1
 }
 
 case "$STAGE" in
@@ -107,14 +109,15 @@ case "$STAGE" in
     for pair in "UnO=uno" "Unbalanced UnO=unbalanced" "Free-Space-Rendering=free_space_rendering" \
                 "Depth-Rendering=depth_rendering" "4D-Occ=4docc"; do
       label=${pair%%=*}; name=${pair#*=}
-      if [ -f "$CKPT/$name.pt" ]; then models+=(--checkpoint "$label=$CKPT/$name.pt")
-      else echo "stage R: $CKPT/$name.pt missing, $label left out"; fi
+      have "$name" "$label" && models+=(--checkpoint "$label=$CKPT/$name.pt")
     done
     "${UNO[@]}" eval-recall "${models[@]}" --out "$OUT/recall" ${RECALL_ARGS:-} 2>&1 | tee -a "$OUT/R.log" ;;
   E)  # UnO and every baseline whose checkpoint exists (the missing ones are named in the tables)
     mkdir -p "$OUT/eval"
-    mapfile -t baselines < <(with_ckpt --unbalanced unbalanced; with_ckpt --free-space free_space_rendering
-                             with_ckpt --depth-rendering depth_rendering)
+    baselines=()
+    have unbalanced "Unbalanced UnO" && baselines+=(--unbalanced "$CKPT/unbalanced.pt")
+    have free_space_rendering Free-Space-Rendering && baselines+=(--free-space "$CKPT/free_space_rendering.pt")
+    have depth_rendering Depth-Rendering && baselines+=(--depth-rendering "$CKPT/depth_rendering.pt")
     "${UNO[@]}" eval --checkpoint "$CKPT/uno.pt" --out "$OUT/eval" "${baselines[@]}" \
       "${EVAL_OPTIONS[@]}" run.progress=false "${EXTRA_ARGS[@]}" 2>&1 | tee -a "$OUT/E.log" ;;
   *)

@@ -38,8 +38,8 @@ HELD_OUT_SEED_OFFSET = 10_000  # as ``uno demo``: held-out synthetic logs use se
 THRESHOLDS = (0.5, 0.8, 0.9, 0.95)
 RAYTRACING_VOXEL = 0.2  # metres
 BASELINES = ("Unbalanced UnO", "Free-Space-Rendering", "Depth-Rendering")
-LOSS_MODE = {"Unbalanced UnO": "unbalanced", "Free-Space-Rendering": "free_space_rendering",
-             "Depth-Rendering": "depth_rendering"}
+LOSS_MODE = {"UnO": "balanced", "Unbalanced UnO": "unbalanced", "Free-Space-Rendering": "free_space_rendering",
+             "Depth-Rendering": "depth_rendering"}  # each world model's `uno train` loss.mode
 BASELINE_FOLDER = {"Unbalanced UnO": "unbalanced_uno", "Free-Space-Rendering": "free_space_rendering",
                    "Depth-Rendering": "depth_rendering"}
 

@@ -4,7 +4,7 @@ frozen on 100 frames as the paper does), in stages that each fit one call of a f
 
     python -m uno.jobs.bev_results pretrain uno        --out OUT   # also: unbalanced, fsr, dr
     python -m uno.jobs.bev_results finetune uno        --out OUT   # also: uno_frozen, implicito, mp3
-    python -m uno.jobs.bev_results ablation            --out OUT   # or one: ablation unbalanced | fsr | dr
+    python -m uno.jobs.bev_results ablation            --out OUT   # or one: ablation uno | unbalanced | fsr | dr
     python -m uno.jobs.bev_results report              --out OUT   # CPU: tables, PNG, JSON
     python -m uno.jobs.bev_results next --out OUT --minutes 7     # or: the next unfinished stages, in order
 
@@ -39,10 +39,10 @@ from uno.train.build import build_trainer
 from uno.train.config import load_config
 from uno.train.finetune import run_finetune
 
+from .benchmark import LOSS_MODE
 from .eval_bev import run_eval_bev
 
 PRETRAIN = {"uno": "UnO", "unbalanced": "Unbalanced UnO", "fsr": "Free-Space-Rendering", "dr": "Depth-Rendering"}
-LOSS_MODE = {"uno": "balanced", "unbalanced": "unbalanced", "fsr": "free_space_rendering", "dr": "depth_rendering"}
 FINETUNE = {"uno": ("UnO", "bev", False), "uno_frozen": ("UnO frozen", "bev", True),
             "implicito": ("ImplicitO", "implicito", False), "mp3": ("MP3", "mp3", False)}
 BUDGETS = ("1", "10", "100", "1000", "all")
@@ -70,7 +70,7 @@ def pretrain(method: str, out: Path, config: str, overrides: Sequence[str], dead
     ``uno train``'s trainer (``loss.mode`` names the procedure); resumable, paused at ``deadline``."""
     folder = out / "pretrain" / method
     path = folder / "checkpoint.pt"
-    cfg = load_config(config, [f"run.out_dir={folder}", f"loss.mode={LOSS_MODE[method]}", *overrides])
+    cfg = load_config(config, [f"run.out_dir={folder}", f"loss.mode={LOSS_MODE[PRETRAIN[method]]}", *overrides])
     trainer = build_trainer(cfg, resume=True)
     trainer.validator = _Deadline(deadline)
     if trainer.step < cfg.optim.total_steps:

@@ -35,8 +35,9 @@ from uno.data.bev_labels import DEFAULT_CLASSES, annotation_tracks, bev_labels, 
     synthetic_tracks
 from uno.data.windows import history_points, window_sweeps
 from uno.model import ModelConfig
+from uno.model.weights import load_weights, read_header, resolve
 
-from .build import build_dataset, load_model, replace_nested
+from .build import build_dataset, model_of, replace_nested
 from .checkpoint import load_checkpoint
 from .config import DataSection, ModelSection, OptimSection, RunSection, apply_override, from_dict
 from .distributed import DistInfo, all_reduce_sum
@@ -375,30 +376,22 @@ def build_finetune(cfg: FinetuneConfig, checkpoint: Optional[str] = None, dist_i
     return trainer, stopper, names, chosen
 
 
-def is_weights_file(checkpoint: str) -> bool:
-    """A ``.safetensors`` weights file (``uno weights``) or the name of shipped weights, not a checkpoint."""
-    from uno.model.weights import shipped_names
-
-    return str(checkpoint).endswith(".safetensors") or str(checkpoint) in shipped_names()
-
-
 def pretrained_uno(checkpoint: str, cfg: FinetuneConfig) -> torch.nn.Module:
     """The UnO that head ``bev`` fine-tunes: of a ``uno train`` checkpoint (its ``model`` section must be the
     config's) or of a weights file / shipped name (its model config must be the config's preset's)."""
-    if is_weights_file(checkpoint):
-        from uno.model.weights import load_weights, resolve
-
-        uno, header = load_weights(resolve(checkpoint))
+    path = resolve(checkpoint)
+    if path.suffix == ".safetensors":
+        uno, header = load_weights(path)
         if header["model_config"] != model_config(cfg.model):
             raise ValueError(f"weights '{checkpoint}' hold a {header['preset']!r} model, but this run's model is "
                              f"preset {cfg.model.preset!r} with overrides {cfg.model.overrides}")
         return uno
-    pre = load_checkpoint(checkpoint)["config"]
-    if "bev" in pre:
+    state = load_checkpoint(path)
+    if "bev" in state["config"]:
         raise ValueError(f"checkpoint '{checkpoint}' is a BEV fine-tuning checkpoint; give a UnO (world "
                          f"model) checkpoint of `uno train`")
-    _check_matches(cfg, pre, checkpoint, ("model.preset", "model.overrides"))
-    return load_model(checkpoint)
+    _check_matches(cfg, state["config"], checkpoint, ("model.preset", "model.overrides"))
+    return model_of(state)
 
 
 def cached_dataset(cache: Optional[dict], section: DataSection, seed: int):
@@ -438,12 +431,9 @@ def finetune_overrides(out: Optional[str], labels: Optional[str], frozen: bool, 
 def default_config_name(checkpoint: Optional[str], head: Optional[str]) -> str:
     """The shipped fine-tuning config named after the checkpoint's model preset (``small`` without one)."""
     if checkpoint and (head or "bev") == "bev":
-        if is_weights_file(checkpoint):
-            from uno.model.weights import read_header, resolve
-
-            preset = read_header(resolve(checkpoint))["preset"]
-        else:
-            preset = load_checkpoint(checkpoint)["config"]["model"]["preset"]
+        path = resolve(checkpoint)
+        preset = (read_header(path)["preset"] if path.suffix == ".safetensors"
+                  else load_checkpoint(path)["config"]["model"]["preset"])
         if preset not in finetune_config_names():
             raise ValueError(f"no shipped fine-tuning config for model preset {preset!r} (have "
                              f"{finetune_config_names()}); give --config")
