@@ -111,15 +111,21 @@ def test_chunked_rendering_matches_one_chunk(gen):
 
 
 def test_rendered_depths_are_clamped_to_the_samples_reach(gen):
+    """render_rays and the benchmark's read-outs of a learned head (LearnedRendering, UnOReadouts) alike."""
     world = WallWorld()
     head = RenderHead(RendererConfig.preset("small")).eval()
-    rays = data_rays.future_rays(wall_window(gen, n_rays=40), "cpu")
+    sample = wall_window(gen, n_rays=40)
+    rays = data_rays.future_rays(sample, "cpu")
     reach = head.cfg.step * (head.cfg.n_points - 1)  # 51 m: 256 samples every 0.2 m
     for bias, want in ((-1e4, 0.0), (1e4, reach)):  # a head whose regression left the range
         with torch.no_grad():
             head.mlp[-1].bias.fill_(bias)
-        depth = render_rays(world, head, None, rays["origins"], rays["directions"], rays["times"])
-        torch.testing.assert_close(depth, torch.full_like(depth, want))
+        readouts = {"render_rays": render_rays(world, head, None, rays["origins"], rays["directions"], rays["times"]),
+                    "LearnedRendering": baselines.LearnedRendering(world, head)(sample, rays),
+                    "UnOReadouts": baselines.UnOReadouts(world, head, [0.5])(sample, rays)["UnO"]}
+        for name, depth in readouts.items():
+            assert depth.dtype == torch.float32, name
+            torch.testing.assert_close(depth, torch.full_like(depth, want), msg=name)
 
 
 def test_future_rays_and_per_sweep_picks(gen):

@@ -66,7 +66,7 @@ class LearnedRendering:
 
     def __call__(self, sample: Dict, rays: Dict[str, torch.Tensor]) -> torch.Tensor:
         return read_along_rays(self.model, sample, rays, self.head.cfg,
-                               lambda logits, inside: {"depth": self.head(logits, inside)})["depth"]
+                               lambda logits, inside: {"depth": self.head.read_depth(logits, inside)})["depth"]
 
 
 class UnOReadouts:
@@ -78,7 +78,7 @@ class UnOReadouts:
 
     def __call__(self, sample: Dict, rays: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
         def readout(logits, inside):
-            return {"UnO": self.head(logits, inside), **_thresholds(logits, inside, self.head.cfg, self.taus)}
+            return {"UnO": self.head.read_depth(logits, inside), **_thresholds(logits, inside, self.head.cfg, self.taus)}
 
         return read_along_rays(self.model, sample, rays, self.head.cfg, readout)
 

@@ -99,7 +99,7 @@ class _RendererFit:
         logits, inside, depth = self.val
         self.head.eval()
         with torch.no_grad():
-            loss = float((self.head(logits, inside) - depth).abs().mean())
+            loss = float((self.head.read_depth(logits, inside) - depth).abs().mean())
         self.head.train()
         self.history.append([step, loss])
         if loss < self.best:

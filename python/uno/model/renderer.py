@@ -131,7 +131,8 @@ def sinusoidal_encoding(n: int, width: int) -> torch.Tensor:
 
 
 class RenderHead(nn.Module):
-    """logits [R, N_r] and inside mask [R, N_r] -> depth [R] (m)."""
+    """logits [R, N_r] and inside mask [R, N_r] -> depth [R] (m): ``forward`` the unbounded regression (trained
+    with L1), ``read_depth`` the read-out every evaluation uses."""
 
     def __init__(self, cfg: RendererConfig):
         super().__init__()
@@ -168,6 +169,11 @@ class RenderHead(nn.Module):
         x = self.cnn(x.transpose(1, 2))                                                  # [R, C, L]
         return self.mlp(x.flatten(1))[:, 0]
 
+    def read_depth(self, logits: torch.Tensor, inside: torch.Tensor) -> torch.Tensor:
+        """Depth [R] (m, float32) clamped to the samples' reach [0, ``max_depth``], so a poorly trained head
+        never reports a negative depth or one beyond the rays' samples."""
+        return self(logits, inside).float().clamp_(0.0, self.cfg.max_depth)
+
 
 def render_rays(model, head: RenderHead, z: torch.Tensor, origins: torch.Tensor, directions: torch.Tensor,
                 times: torch.Tensor, progress: bool = False) -> torch.Tensor:
@@ -175,8 +181,7 @@ def render_rays(model, head: RenderHead, z: torch.Tensor, origins: torch.Tensor,
 
     Needs only the rays' origins [R, 3], unit directions [R, 3] and times [R]; memory is bounded by the
     chunk (chunk_rays * N_r decoder queries), whatever R is. Runs under ``torch.inference_mode`` and, on
-    CUDA, bf16 autocast. The head regresses depth without bounds (trained with L1); its read-out is clamped
-    to the samples' reach [0, ``max_depth``], so a poorly trained head never reports a negative depth.
+    CUDA, bf16 autocast; depths are the head's clamped read-out (``RenderHead.read_depth``).
     """
     chunk = head.cfg.chunk_rays
     out = torch.empty(origins.shape[0], device=origins.device)
@@ -184,7 +189,7 @@ def render_rays(model, head: RenderHead, z: torch.Tensor, origins: torch.Tensor,
         for r0 in tqdm(range(0, origins.shape[0], chunk), desc="render", unit="chunk", disable=not progress):
             sl = slice(r0, r0 + chunk)
             logits, inside = logits_along_rays(model, z, origins[sl], directions[sl], times[sl], head.cfg)
-            out[sl] = head(logits, inside).float().clamp_(0.0, head.cfg.max_depth)
+            out[sl] = head.read_depth(logits, inside)
     return out
 
 
