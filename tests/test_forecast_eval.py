@@ -78,6 +78,35 @@ def test_uno_eval_mode_picks_one_protocol(checkpoint, tmp_path, capsys):
     assert forecast.TABLES["evalkit"] not in (tmp_path / "results.md").read_text()
 
 
+def test_uno_eval_in_parts_reuses_the_oracle_and_the_renderers(checkpoint, tmp_path, capsys):
+    """--only oracle, then --only renderers (from a copy of the checkpoint elsewhere), then the full run:
+    the last marches no oracle window and trains no renderer."""
+    args = ["--out", str(tmp_path / "eval"), "--renderer-steps", "1", "--ray-stride", "400", *TINY]
+    main(["eval", "--checkpoint", str(checkpoint), "--only", "oracle", *args])
+    out = capsys.readouterr().out
+    assert f"oracle depths of 1 windows in {tmp_path / 'eval' / 'oracle'} (0 of them there already)" in out
+    assert len(list((tmp_path / "eval" / "oracle").glob("window_*.npy"))) == 1
+    assert not (tmp_path / "eval" / "results.json").exists() and "renderer of" not in out
+    copy = tmp_path / "elsewhere" / "uno.pt"
+    copy.parent.mkdir()
+    copy.write_bytes(checkpoint.read_bytes())
+    main(["eval", "--checkpoint", str(copy), "--only", "renderers", *args])
+    out = capsys.readouterr().out
+    assert "renderers of UnO in" in out and not (tmp_path / "eval" / "results.json").exists()
+    main(["eval", "--checkpoint", str(checkpoint), *args])
+    out = capsys.readouterr().out
+    assert f"renderer of UnO: reusing {tmp_path / 'eval' / 'renderer_uno.pt'}" in out
+    assert f"oracle depths: 1 of 1 windows read from {tmp_path / 'eval' / 'oracle'}" in out
+    doc = json.loads((tmp_path / "eval" / "results.json").read_text())
+    assert doc["protocols"]["4d-occ"]["methods"]["Oracle occupancy"]["average"]["frames"] == 6
+
+
+def test_uno_eval_only_names_a_part(checkpoint, tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["eval", "--checkpoint", str(checkpoint), "--only", "everything", "--out", str(tmp_path)])
+    assert "invalid choice: 'everything'" in capsys.readouterr().err
+
+
 def ray_sample(gen, n, sweeps, dt, origins=None, depth=None, index=0):
     """A window dict: n rays spread over future sweeps 1..sweeps starting dt apart, nearly horizontal."""
     origins = torch.rand(n, 3, generator=gen) if origins is None else origins
@@ -237,6 +266,10 @@ def test_uno_eval_runs_on_a_real_dataset_root(tmp_path, capsys):
               "--eval-root", str(root), *av2])  # the sample log's windows reach 0.1 s, not the AV2 horizons
     assert failed.value.code == 1
     assert re.search("no future sweep within half a sweep period .* of horizon 0.6 s", capsys.readouterr().err)
+    with pytest.raises(SystemExit):  # real data has no exact occupancy to march
+        main(["eval", "--checkpoint", str(tmp_path / "uno" / "checkpoint.pt"), "--out", str(tmp_path / "eval"),
+              "--eval-root", str(root), "--horizons", "0.1", "--only", "oracle", *av2])
+    assert "the oracle needs data with an exact occupancy (the synthetic world), not av2" in capsys.readouterr().err
     main(["eval", "--checkpoint", str(tmp_path / "uno" / "checkpoint.pt"), "--out", str(tmp_path / "eval"),
           "--renderer-steps", "1", "--ray-stride", "400", "--eval-root", str(root), "--horizons", "0.1", *av2])
     doc = json.loads((tmp_path / "eval" / "results.json").read_text())

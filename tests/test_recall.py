@@ -83,6 +83,59 @@ def test_all_tied_scores_are_one_threshold():
     assert not R.threshold_at_precision(scores, positive, 0.81).reached
 
 
+# --------------------------------------------------------------------------- bootstrap
+
+
+def brute_force_at_edges(scores, labels, num_classes, precision):
+    """Thresholds at every bin edge of R.SCORE_BINS, counted by plain comparisons: the lowest reaching
+    ``precision``; (recall, per-class recall) there, 0 when none does."""
+    evaluated = labels >= -1
+    s, y = scores[evaluated], labels[evaluated]
+    for tau in R.SCORE_BINS[:-1]:  # ascending: the first that reaches it is the lowest
+        picked = s >= tau
+        if picked.sum() and (y[picked] >= 0).sum() / picked.sum() >= precision:
+            per_class = [((s >= tau) & (y == c)).sum() / (y == c).sum() if (y == c).any() else np.nan
+                         for c in range(num_classes)]
+            return ((s >= tau) & (y >= 0)).sum() / (y >= 0).sum(), np.array(per_class)
+    return 0.0, np.array([0.0 if (y == c).any() else np.nan for c in range(num_classes)])
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_binned_operating_point_matches_thresholds_at_every_edge(seed):
+    rng = np.random.default_rng(seed)
+    labels = rng.integers(-2, 3, 400)  # -2 not evaluated, -1 negative, classes 0..2 (class 2 rare below)
+    labels[labels == 2] = np.where(rng.random((labels == 2).sum()) < 0.1, 2, -1)
+    logits = rng.normal(size=400) * 4 + 3 * (labels >= 0)
+    scores = 1 / (1 + np.exp(-logits))
+    scores[:5] = [0.0, 1.0, 0.5, 1 - 1e-9, 1e-9]  # the ends and ties with bin edges
+    hist = R.score_histograms(scores, labels, 3)
+    assert hist.sum() == (labels >= -1).sum()
+    for precision in (0.5, 0.7, 0.9, 1.0):
+        recall, per_class = R.binned_operating_point(hist, precision)
+        want, want_class = brute_force_at_edges(scores, labels, 3, precision)
+        assert recall == pytest.approx(want)
+        np.testing.assert_allclose(per_class, want_class)
+
+
+def test_bootstrap_is_paired_and_collapses_on_identical_windows():
+    rng = np.random.default_rng(0)
+    labels = np.where(rng.random(500) < 0.2, rng.integers(0, 2, 500), -1)  # 20% positives
+    good = np.where(labels >= 0, 0.9, 0.1) + rng.normal(size=500) * 0.05
+    noisy = rng.random(500)
+    h_good = R.score_histograms(good, labels, 2)
+    same = R.bootstrap_recall({"a": np.stack([h_good] * 4), "b": np.stack([h_good] * 4)}, ["car", "bus"], 0.7,
+                              samples=200)
+    assert same["methods"]["b"]["difference"] == [0.0, 0.0]  # the same resamples for both methods
+    point = R.binned_operating_point(h_good * 4, 0.7)[0]
+    assert same["methods"]["a"]["recall"] == pytest.approx([point, point])  # every window alike
+    windows = [R.score_histograms(good[i::5], labels[i::5], 2) for i in range(5)]
+    mixed = R.bootstrap_recall({"good": np.stack(windows), "noisy": np.stack(
+        [R.score_histograms(noisy[i::5], labels[i::5], 2) for i in range(5)])}, ["car", "bus"], 0.7, samples=300)
+    lo, hi = mixed["methods"]["noisy"]["difference"]
+    assert hi < 0 and lo >= -1  # noisy scores never reach precision 0.7: recall 0 against ~1
+    assert set(mixed["methods"]["good"]["classes"]) == {"car", "bus"}
+
+
 def test_threshold_bad_input_names_the_argument():
     with pytest.raises(ValueError, match="'positive' has no positive"):
         R.threshold_at_precision(np.zeros(3), np.zeros(3, bool), 0.7)
@@ -204,7 +257,10 @@ def test_evaluate_recall_oracle_and_inverse_predictors():
     inv = results["methods"]["inverse"]
     assert not inv["reached"] and inv["precision"] == pytest.approx(24 / 76)
     md = R.format_table(results)
-    assert "not reached (best precision 0.316)" in md and "| oracle | 1.0000 | 1.000 | 1.000 | 1.000 |" in md
+    assert "not reached (best precision 0.316)" in md
+    assert "| oracle | 1.0000 | 1.000 | 1.000 | [1.000, 1.000] | - | 1.000 |" in md
+    assert "| inverse | not reached (best precision 0.316) | - | 0 | [0.000, 0.000] | [-1.000, -1.000] |" in md
+    assert results["bootstrap"]["windows"] == 2 and results["bootstrap"]["reference"] == "oracle"
 
 
 def test_sweep_times_are_the_earliest_emission():

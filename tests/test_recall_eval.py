@@ -34,14 +34,17 @@ def test_eval_recall_on_the_synthetic_held_out_logs(checkpoints, tmp_path, capsy
     main(["eval-recall", "--checkpoint", f"UnO={checkpoints['UnO']}", "--checkpoint",
           f"4D-Occ={checkpoints['4D-Occ']}", "--out", str(tmp_path), "--windows", "1", *GRID, *TINY])
     doc = json.loads((tmp_path / "recall.json").read_text())
-    assert doc["split"].startswith("synthetic held-out logs (seeds 10000+), 1 of")
+    assert doc["split"].startswith("synthetic held-out logs (seeds 10000+); 1 windows spread over the "
+                                   "non-overlapping ones (quick option --windows 1): 1 of")
+    assert doc["bootstrap"]["windows"] == 1 and doc["bootstrap"]["reference"] == "UnO"
     assert set(doc["methods"]) == {"UnO", "4D-Occ"}
     assert doc["points"]["positives"] > 0 and doc["points"]["negatives"] > doc["points"]["positives"]
     for m in doc["methods"].values():
         assert m["classes"] and all(0 <= c["recall"] <= 1 for c in m["classes"].values())
         assert (m["threshold"] is not None) == m["reached"]
     md = (tmp_path / "recall.md").read_text()
-    assert "| method | threshold | precision | recall |" in md and "| 4D-Occ |" in md
+    assert "| method | threshold | precision | recall | 95% interval | difference to UnO [95%] |" in md
+    assert "| 4D-Occ |" in md and "paired bootstrap over the 1 windows" in md
     assert (tmp_path / "recall_per_class.png").stat().st_size > 5000
     assert "Geometric 4D occupancy" in capsys.readouterr().out
 
@@ -56,7 +59,8 @@ def test_eval_recall_runs_on_a_real_dataset_root(tmp_path):
     main(["eval-recall", "--checkpoint", f"UnO={tmp_path / 'uno' / 'checkpoint.pt'}", "--out",
           str(tmp_path / "eval"), "--eval-root", str(root), "--times", "0.1", *GRID, *av2])
     doc = json.loads((tmp_path / "eval" / "recall.json").read_text())
-    assert doc["split"] == f"av2 at {root}, 1 of 1 windows"
+    assert doc["split"] == (f"av2 at {root}; every window whose span does not overlap another's (one per log): "
+                            "1 of 1 windows")
     assert doc["points"]["positives"] > 0
     assert all(name.isupper() for name in doc["methods"]["UnO"]["classes"])  # AV2 categories
 

@@ -282,6 +282,39 @@ def test_oracle_reads_the_first_occupied_sample(gen):
     assert depth[0] == pytest.approx(cfg.max_depth)
 
 
+def test_oracle_depths_are_cached_per_window_and_rays(gen, tmp_path):
+    """A window's oracle depths are marched once into cache_dir and read back for the same rays; other rays,
+    another renderer spacing or a damaged file are marched again."""
+    cfg = RendererConfig.preset("small")
+    rays = data_rays.future_rays(wall_window(gen, n_rays=30), "cpu")
+    queried = []
+
+    def wall(index, q):
+        queried.append(q.shape[0])
+        return q[:, 0] > WALL_X
+
+    oracle = baselines.OracleOccupancy(wall, cfg, block=7, cache_dir=tmp_path / "oracle")
+    first = oracle({"meta": {"index": 3}}, rays)
+    assert queried and oracle.reused == 0
+    files = list((tmp_path / "oracle").glob("window_3_*.npy"))
+    assert len(files) == 1
+    queried.clear()
+    again = baselines.OracleOccupancy(wall, cfg, block=7, cache_dir=tmp_path / "oracle")({"meta": {"index": 3}}, rays)
+    assert queried == [] and torch.equal(again, first)
+    fewer = {k: v[:20] for k, v in rays.items()}
+    torch.testing.assert_close(oracle({"meta": {"index": 3}}, fewer), first[:20])
+    assert queried and len(list((tmp_path / "oracle").glob("*.npy"))) == 2
+    coarse = RendererConfig.preset("small", step=0.4)
+    queried.clear()
+    baselines.OracleOccupancy(wall, coarse, cache_dir=tmp_path / "oracle")({"meta": {"index": 3}}, rays)
+    assert queried
+    files[0].write_bytes(b"not an array")
+    queried.clear()
+    repaired = oracle({"meta": {"index": 3}}, rays)
+    assert queried and torch.equal(repaired, first)
+    assert not list((tmp_path / "oracle").glob("*.partial.npy"))
+
+
 def test_uno_readouts_decode_once_for_every_row(gen):
     world = WallWorld()
     cfg = RendererConfig.preset("small", chunk_rays=8)

@@ -139,6 +139,9 @@ def _eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--train-baselines", action="store_true", help="train the baselines not given")
     p.add_argument("--train-only", action="append", default=[], choices=sorted(BASELINE_FLAGS),
                    help="train this baseline into --out, then stop (repeatable; a run in parts)")
+    p.add_argument("--only", choices=("oracle", "renderers"),
+                   help="do this part into --out, then stop; a later run reuses it: oracle = march the synthetic "
+                        "world's floor (CPU), renderers = train the learned renderers")
     p.add_argument("overrides", nargs="*", metavar="section.key=value", help="checkpoint config overrides")
 
 
@@ -159,7 +162,7 @@ def evaluate(args: argparse.Namespace) -> None:
                   modes=MODES if args.mode == "both" else (args.mode,), baseline_checkpoints=given,
                   train_baselines=args.train_baselines, train_only=[BASELINE_FLAGS[n] for n in args.train_only],
                   eval_root=args.eval_root,
-                  held_out_seed=args.held_out_seed, horizons=horizons)
+                  held_out_seed=args.held_out_seed, horizons=horizons, only=args.only)
 
 
 def _finetune_arguments(p: argparse.ArgumentParser) -> None:
@@ -218,7 +221,8 @@ def _eval_recall_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", action="append", required=True, metavar="NAME=PATH",
                    help="a named world model checkpoint (UnO, Unbalanced UnO, ..., 4D-Occ); repeat")
     p.add_argument("--out", default="runs/eval_recall", help="output folder")
-    p.add_argument("--windows", type=int, default=8, help="held-out windows evaluated (spread evenly)")
+    p.add_argument("--windows", type=int, help="quick option: this many of the non-overlapping held-out windows "
+                                               "(default: all of them)")
     p.add_argument("--eval-root", help="AV2/KITTI/nuScenes split folder to evaluate (real data)")
     p.add_argument("--times", type=float, nargs="+", default=[0.6, 1.2, 1.8, 2.4, 3.0],
                    help="evaluation times, s after the newest history sweep")

@@ -19,10 +19,13 @@ World models are read under ``torch.inference_mode`` and, on CUDA, bf16 autocast
 (``chunk_rays * N_r`` queries, only in-ROI ones decoded) per decoder call.
 """
 
+import hashlib
 import os
 from concurrent.futures import ThreadPoolExecutor
-from typing import Callable, Dict, Sequence, Tuple
+from pathlib import Path
+from typing import Callable, Dict, Optional, Sequence, Tuple
 
+import numpy as np
 import torch
 
 import uno_ext
@@ -115,11 +118,19 @@ class OracleOccupancy:
     ``sample["meta"]["index"]`` the window. Samples are marched ``block`` at a time, and only rays not yet
     hit are queried further (the answer is the same as querying all ``cfg.n_points``); ``workers`` threads
     march parts of the rays (the oracle is numpy, which releases the GIL).
+
+    With ``cache_dir``, a window's depths are saved there (``window_<index>_<key>.npy``, float32; the key
+    hashes the rays and the renderer's spacing and range) and read back whenever the same rays come again,
+    so the floor is marched once per split, on any machine (``uno eval --only oracle``); ``reused`` counts
+    the windows read back.
     """
 
-    def __init__(self, occupancy: Callable, cfg: RendererConfig, block: int = 64, workers: int = 0):
+    def __init__(self, occupancy: Callable, cfg: RendererConfig, block: int = 64, workers: int = 0,
+                 cache_dir: Optional[os.PathLike] = None):
         self.occupancy, self.cfg, self.block = occupancy, cfg, block
         self.workers = workers or min(16, os.cpu_count() or 1)
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else None
+        self.reused = 0
 
     def _march(self, index: int, o: torch.Tensor, u: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         depth = torch.full((o.shape[0],), self.cfg.max_depth, dtype=torch.float64)
@@ -136,13 +147,36 @@ class OracleOccupancy:
             open_rays = open_rays[~hit]
         return depth
 
+    def _cached(self, path: Path, rays: int) -> Optional[torch.Tensor]:
+        """The depths saved at ``path``, or None when missing, unreadable or of another ray count."""
+        try:
+            depth = np.load(path, allow_pickle=False)
+        except (OSError, ValueError):
+            return None
+        return torch.from_numpy(depth) if depth.shape == (rays,) and depth.dtype == np.float32 else None
+
     def __call__(self, sample: Dict, rays: Dict[str, torch.Tensor]) -> torch.Tensor:
         index = sample["meta"]["index"]
-        o, u, t = (rays[k].detach().cpu().double() for k in ("origins", "directions", "times"))
+        o, u, t = (rays[k].detach().cpu().double().contiguous() for k in ("origins", "directions", "times"))
+        path = None
+        if self.cache_dir is not None:
+            key = hashlib.sha256(repr((self.cfg.n_points, self.cfg.step, self.cfg.max_depth)).encode())
+            for part in (o, u, t):
+                key.update(part.numpy().tobytes())
+            path = self.cache_dir / f"window_{index}_{key.hexdigest()[:24]}.npy"
+            depth = self._cached(path, o.shape[0])
+            if depth is not None:
+                self.reused += 1
+                return depth.to(rays["origins"].device)
         parts = torch.arange(o.shape[0]).tensor_split(self.workers)
         with ThreadPoolExecutor(self.workers) as pool:
-            depth = list(pool.map(lambda p: self._march(index, o[p], u[p], t[p]), parts))
-        return torch.cat(depth).to(rays["origins"].device, torch.float32)
+            depth = torch.cat(list(pool.map(lambda p: self._march(index, o[p], u[p], t[p]), parts))).float()
+        if path is not None:  # written whole, then renamed: an interrupted run leaves no partial file
+            path.parent.mkdir(parents=True, exist_ok=True)
+            partial = path.with_suffix(".partial.npy")
+            np.save(partial, depth.numpy())
+            os.replace(partial, path)
+        return depth.to(rays["origins"].device)
 
 
 class RayTracing:

@@ -99,6 +99,19 @@ def _frame(mode: str, rays: Dict[str, torch.Tensor], sel: torch.Tensor, depth: t
     return frame_metrics_4docc(o, u, d_gt, d_pred)
 
 
+def frame_rays(sample: Dict, device, horizons: Sequence[float], period_s: float, ray_stride: int,
+               where: str) -> Tuple[Dict[str, torch.Tensor], Dict[str, int]]:
+    """The rays a window is scored on (``future_rays`` of the sweeps nearest ``horizons``, every
+    ``ray_stride``-th) and {horizon label: sweep id} (``select_horizons``)."""
+    rays = future_rays(sample, device)
+    chosen = select_horizons(rays, horizons, period_s, where)
+    keep = torch.zeros_like(rays["sweep"], dtype=torch.bool)
+    for sweep in chosen.values():
+        keep |= rays["sweep"] == sweep
+    keep = torch.nonzero(keep)[:, 0][::ray_stride]
+    return {k: v[keep] for k, v in rays.items()}, chosen
+
+
 def evaluate_forecasts(methods: Dict[str, DepthMethod], dataset, indices: Sequence[int], device,
                        horizons: Sequence[float], period_s: float, modes: Sequence[str] = MODES,
                        ray_stride: int = 1, roi=None, moving_fn=None, ray_frame=None,
@@ -127,13 +140,7 @@ def evaluate_forecasts(methods: Dict[str, DepthMethod], dataset, indices: Sequen
     per_window: Dict[str, Dict[str, List]] = {mode: {} for mode in modes}
     for index in tqdm(indices, desc="eval windows", unit="window", disable=not progress):
         sample = dataset[index]
-        rays = future_rays(sample, device)
-        chosen = select_horizons(rays, horizons, period_s, f"window {index}")
-        keep = torch.zeros_like(rays["sweep"], dtype=torch.bool)
-        for sweep in chosen.values():
-            keep |= rays["sweep"] == sweep
-        keep = torch.nonzero(keep)[:, 0][::ray_stride]
-        rays = {k: v[keep] for k, v in rays.items()}
+        rays, chosen = frame_rays(sample, device, horizons, period_s, ray_stride, f"window {index}")
         scored = rays
         if ray_frame is not None:
             rays, transform = ray_frame(index, rays)

@@ -22,6 +22,11 @@ Protocol (``RecallConfig``):
   reported beside it.
 - Recall per class: the fraction of the class's positive points with score >= tau (classes with no
   positive point: NaN, shown as "-").
+- Intervals: a paired bootstrap over windows (``bootstrap_recall``): the same resampled windows for every
+  method, the threshold found again in each resample, 95% percentile intervals of each method's recall
+  and of its difference to the first method's. Resamples search the threshold on per-window score
+  histograms (``SCORE_BINS``: 0.01 wide in logit, so thresholds up to 1 - 1e-7 stay apart) instead of
+  the exact scores; the point estimates above are exact.
 """
 
 import json
@@ -38,6 +43,10 @@ from uno_ext.raycast import UNKNOWN
 from .visibility import EvalGrid, available_bytes, check_memory, sweep_rays, visibility_codes
 
 NEGATIVE, NOT_EVALUATED = -1, -2  # point labels besides the class ids (>= 0) of positives
+LOGIT_EDGES = np.linspace(-16.0, 16.0, 3201)
+SCORE_BINS = np.r_[0.0, 1.0 / (1.0 + np.exp(-LOGIT_EDGES)), 1.0]
+"""Histogram edges of the bootstrap's scores in [0, 1]: 0.01 logit wide over logits [-16, 16]; bin k holds
+scores in [SCORE_BINS[k], SCORE_BINS[k + 1]), the last bin also 1.0."""
 
 
 @dataclass
@@ -179,6 +188,59 @@ def recall_per_class(scores: np.ndarray, labels: np.ndarray, num_classes: int,
     return out
 
 
+def score_histograms(scores: np.ndarray, labels: np.ndarray, num_classes: int) -> np.ndarray:
+    """int64 [num_classes + 1, len(SCORE_BINS) - 1]: row 0 counts the negatives' scores per bin, row c + 1
+    the positives of class c (labels as ``point_labels``; not-evaluated points are left out)."""
+    bins = np.clip(np.searchsorted(SCORE_BINS, scores, side="right") - 1, 0, len(SCORE_BINS) - 2)
+    rows = np.where(labels >= 0, labels + 1, 0)
+    keep = labels >= NEGATIVE
+    flat = rows[keep] * (len(SCORE_BINS) - 1) + bins[keep]
+    return np.bincount(flat, minlength=(num_classes + 1) * (len(SCORE_BINS) - 1)).reshape(num_classes + 1, -1)
+
+
+def binned_operating_point(hist: np.ndarray, precision: float) -> Tuple[float, np.ndarray]:
+    """(recall over all positives, recall per class [C] (NaN without positives)) at the lowest bin edge
+    whose precision reaches ``precision``, from ``score_histograms`` rows summed over windows; 0 where no
+    edge reaches it."""
+    tail = np.cumsum(hist[:, ::-1], axis=1)  # points with score >= each bin's lower edge, highest first
+    tp, total = tail[1:].sum(0), tail[:, -1]
+    predicted = tp + tail[0]
+    ok = np.flatnonzero((predicted > 0) & (tp >= precision * np.maximum(predicted, 1)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        if len(ok) == 0 or tp[-1] == 0:
+            return 0.0, np.where(total[1:] > 0, 0.0, np.nan)
+        k = ok[-1]
+        return float(tp[k] / tp[-1]), np.where(total[1:] > 0, tail[1:, k] / total[1:], np.nan)
+
+
+def bootstrap_recall(histograms: Dict[str, np.ndarray], class_names: Sequence[str], precision: float,
+                     samples: int = 1000, seed: int = 0) -> Dict:
+    """Paired bootstrap over windows of recall at ``precision``: ``histograms`` {method: int [W, C + 1, bins]}
+    (``score_histograms`` per window). Returns {"samples", "windows", "reference", "methods": {name:
+    {"recall": [lo, hi], "difference": [lo, hi] (to the reference, the first method), "classes": {class:
+    [lo, hi]}}}}, 95% percentile intervals."""
+    names = list(histograms)
+    windows = next(iter(histograms.values())).shape[0]
+    rng = np.random.default_rng(seed)
+    picks = rng.integers(0, windows, size=(samples, windows))
+    recall = {n: np.empty(samples) for n in names}
+    per_class = {n: np.empty((samples, len(class_names))) for n in names}
+    for b, pick in enumerate(picks):
+        counts = np.bincount(pick, minlength=windows)
+        for n in names:
+            recall[n][b], per_class[n][b] = binned_operating_point(
+                np.tensordot(counts, histograms[n], axes=1), precision)
+
+    def interval(x):
+        x = x[np.isfinite(x)]
+        return [float(v) for v in np.percentile(x, [2.5, 97.5])] if len(x) else None
+
+    return {"samples": samples, "windows": windows, "reference": names[0], "methods": {
+        n: {"recall": interval(recall[n]), "difference": interval(recall[n] - recall[names[0]]),
+            "classes": {c: interval(per_class[n][:, i]) for i, c in enumerate(class_names)}}
+        for n in names}}
+
+
 # --------------------------------------------------------------------------- evaluation
 
 Predictor = Callable[[torch.Tensor], torch.Tensor]  # queries [N, 4] -> probabilities [N]
@@ -187,14 +249,16 @@ PredictorFactory = Callable[[Dict], Predictor]  # a window dict -> its predictor
 
 def evaluate_recall(predictors: Dict[str, PredictorFactory], dataset, indices: Sequence[int],
                     class_names: Sequence[str], cfg: RecallConfig = RecallConfig(),
-                    device: torch.device = torch.device("cpu"), progress: bool = False) -> Dict:
+                    device: torch.device = torch.device("cpu"), progress: bool = False,
+                    bootstrap: int = 1000, seed: int = 0) -> Dict:
     """Recall at precision ``cfg.precision`` per class of each model on windows ``indices``.
 
     ``predictors`` maps a method name to a factory that, given a window dict, returns the model's
     occupancy probabilities at queries [N, 4] (e.g. ``occupancy.model_predictor`` bound to a model).
     Returns ``{"config", "windows", "points": {"positives", "negatives"}, "methods": {name:
     {"threshold", "precision", "recall", "reached", "classes": {class name: {"recall",
-    "positives"}}}}}``.
+    "positives"}}}}, "bootstrap": bootstrap_recall(...)}`` (intervals with ``bootstrap`` resamples, seed
+    ``seed``).
     """
     if not predictors:
         raise ValueError("evaluate_recall: argument 'predictors' is empty")
@@ -205,7 +269,7 @@ def evaluate_recall(predictors: Dict[str, PredictorFactory], dataset, indices: S
     from tqdm import tqdm
 
     scores = {name: [] for name in predictors}
-    labels = []
+    labels, histograms = [], {name: [] for name in predictors}
     for index in tqdm(indices, desc="recall", unit="window", disable=not progress):
         sample = dataset[index]
         meta = sample.get("meta", {})
@@ -216,6 +280,7 @@ def evaluate_recall(predictors: Dict[str, PredictorFactory], dataset, indices: S
         for name, factory in predictors.items():
             predict = factory(sample)
             scores[name].append(torch.cat([predict(q) for q in queries.split(cfg.chunk)]).float().cpu().numpy())
+            histograms[name].append(score_histograms(scores[name][-1], labels[-1], len(class_names)))
     labels = np.concatenate(labels)
     positive = labels >= 0
     if not positive.any():
@@ -230,6 +295,8 @@ def evaluate_recall(predictors: Dict[str, PredictorFactory], dataset, indices: S
         per_class = recall_per_class(s, labels, len(class_names), point)
         results["methods"][name] = {**asdict(point), "classes": {
             class_names[c]: v for c, v in per_class.items() if v["positives"] > 0}}
+    results["bootstrap"] = bootstrap_recall({n: np.stack(h) for n, h in histograms.items()}, class_names,
+                                            cfg.precision, bootstrap, seed)
     return results
 
 
@@ -247,19 +314,25 @@ def format_table(results: Dict) -> str:
     methods = results["methods"]
     classes = sorted({c for m in methods.values() for c in m["classes"]},
                      key=lambda c: -next(iter(methods.values()))["classes"].get(c, {"positives": 0})["positives"])
-    head = ["method", "threshold", "precision", "recall"] + classes
+    boot = results.get("bootstrap")
+    span = (lambda iv: "-" if iv is None else f"[{iv[0]:.3f}, {iv[1]:.3f}]")
+    head = ["method", "threshold", "precision", "recall"] + (
+        ["95% interval", f"difference to {boot['reference']} [95%]"] if boot else []) + classes
     rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, m in methods.items():
         if m["reached"]:
             cells = [name, f"{m['threshold']:.4f}", f"{m['precision']:.3f}", f"{m['recall']:.3f}"]
         else:
             cells = [name, f"not reached (best precision {m['precision']:.3f})", "-", "0"]
+        if boot:
+            mine = boot["methods"][name]
+            cells += [span(mine["recall"]), "-" if name == boot["reference"] else span(mine["difference"])]
         for c in classes:
             r = m["classes"].get(c, {"recall": float("nan")})["recall"]
             cells.append("-" if math.isnan(r) else f"{r:.3f}")
         rows.append("| " + " | ".join(cells) + " |")
     first = next(iter(methods.values()))["classes"]
-    rows.append("| positive points | | | | " + " | ".join(str(first[c]["positives"]) if c in first else "0"
+    rows.append("| positive points | | | | " + ("| | " if boot else "") + " | ".join(str(first[c]["positives"]) if c in first else "0"
                                                      for c in classes) + " |")
     return "\n".join(rows)
 
@@ -299,7 +372,10 @@ def write_results(out_dir, results: Dict, split: str) -> str:
           f"Split: {split}. Times {cfg['times']} s; {cfg['grid']['voxel']} m grid over "
           f"{cfg['grid']['extent']} m x {cfg['grid']['extent']} m, z in {cfg['grid']['z_range']} m; "
           f"{results['points']['positives']} positive and {results['points']['negatives']} negative "
-          f"points. Threshold: the lowest at which precision over all points >= {cfg['precision']}.\n\n"
+          f"points. Threshold: the lowest at which precision over all points >= {cfg['precision']}."
+          + (f" Intervals: paired bootstrap over the {results['bootstrap']['windows']} windows "
+             f"({results['bootstrap']['samples']} resamples, threshold found again in each on binned scores)."
+             if "bootstrap" in results else "") + "\n\n"
           + format_table(results) + "\n")
     (out / "recall.md").write_text(md)
     (out / "recall.json").write_text(json.dumps({**results, "split": split}, indent=1))

@@ -15,17 +15,20 @@ checkpoint's ``data.root`` stays the training windows the renderer learns from).
 """
 
 import dataclasses
+import hashlib
 import json
 from pathlib import Path
 from typing import Dict, Optional, Sequence
 
 import torch
+from tqdm import tqdm
 
 from uno.data.rays import horizon_rays, sweep_period_s
 from uno.data.windows import EVAL_HORIZONS_S
 from uno.eval import baselines
 from uno.eval.av2_challenge import ChallengeFrame
-from uno.eval.forecast import evaluate_forecasts, non_overlapping_windows, paired_bootstrap, write_results
+from uno.eval.forecast import (evaluate_forecasts, frame_rays, non_overlapping_windows, paired_bootstrap,
+                               write_results)
 from uno.eval.pointcloud_metrics import MODES
 from uno.eval.ray_training import fit_renderers
 from uno.model.renderer import RendererConfig, RenderHead
@@ -37,6 +40,7 @@ from uno.train.distributed import pick_device
 HELD_OUT_SEED_OFFSET = 10_000  # as ``uno demo``: held-out synthetic logs use seeds no training log uses
 THRESHOLDS = (0.5, 0.8, 0.9, 0.95)
 RAYTRACING_VOXEL = 0.2  # metres
+ONLY = ("oracle", "renderers")  # the parts run_benchmark(only=...) can do alone
 BASELINES = ("Unbalanced UnO", "Free-Space-Rendering", "Depth-Rendering")
 LOSS_MODE = {"UnO": "balanced", "Unbalanced UnO": "unbalanced", "Free-Space-Rendering": "free_space_rendering",
              "Depth-Rendering": "depth_rendering"}  # each world model's `uno train` loss.mode
@@ -76,20 +80,30 @@ def train_world_model(name: str, cfg: TrainConfig, out: Path):
     return trainer.model.eval(), Path(tree["run"]["out_dir"]) / "checkpoint.pt"
 
 
+def file_digest(path) -> str:
+    """"sha256:<hex>" of a file's bytes: what a saved renderer records of its world model's checkpoint."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return f"sha256:{digest.hexdigest()}"
+
+
 def _renderers(models: Dict[str, tuple], rcfg: RendererConfig, cfg: TrainConfig, out: Path, device, train_set,
                horizons, steps: Optional[int], progress: bool) -> Dict[str, tuple]:
     """The learned renderer of each {name: (world model, its checkpoint path)}: {name: (head, fit record)}.
 
     A head is read back from ``renderer_<name>.pt`` + ``.json`` in ``out`` when a previous run saved it for
-    the same checkpoint (path and modification time), renderer config and step cap (so a run cut short goes
-    on with its renderers); the others are trained together (``fit_renderers``: early stopping, each window
+    the same checkpoint (its bytes' digest: a copy elsewhere counts as the same), renderer config and step cap
+    (so a run cut short, or run in parts on other machines, goes on with its renderers); the others are
+    trained together (``fit_renderers``: early stopping, each window
     loaded once for all) and saved there."""
     config = json.loads(json.dumps(dataclasses.asdict(rcfg)))  # as a JSON record reads back (lists)
     done, pending = {}, {}
     for name, (model, source) in models.items():
         slug = name.replace(" ", "_").replace("-", "_").lower()
         weights, record = out / f"renderer_{slug}.pt", out / f"renderer_{slug}.json"
-        source = f"{source}@{Path(source).stat().st_mtime_ns}"
+        source = file_digest(source)
         head = RenderHead(rcfg)
         if weights.exists() and record.exists():
             fit = json.loads(record.read_text())
@@ -135,13 +149,15 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
                   modes: Sequence[str] = MODES, baseline_checkpoints: Optional[Dict[str, str]] = None,
                   train_baselines: bool = False, train_only: Sequence[str] = (), eval_root: Optional[str] = None,
                   held_out_seed: Optional[int] = None, horizons: Optional[Sequence[float]] = None,
-                  progress: bool = True) -> Dict:
+                  only: Optional[str] = None, progress: bool = True) -> Dict:
     """Runs the benchmark; returns {mode: {method: summary}} (see ``forecast.evaluate_forecasts``).
 
     ``renderer`` is a ``RendererConfig`` preset name, by default the checkpoint's model preset;
     ``renderer_steps`` caps the renderer's steps (default: its ``max_steps``; early stopping picks the step).
     ``horizons`` (s) default to the dataset's (``EVAL_HORIZONS_S``). ``train_only``: names of ``BASELINES``
-    to train into ``out_dir``, then stop (a run in parts, one baseline per call).
+    to train into ``out_dir``, then stop (a run in parts, one baseline per call). ``only`` (one of ``ONLY``)
+    does one part into ``out_dir`` and stops: "oracle" marches the oracle floor of the split into
+    ``out_dir/oracle`` (no GPU needed), "renderers" trains the learned renderers; a later full run reuses both.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -149,6 +165,8 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
     given = {k: v for k, v in (baseline_checkpoints or {}).items() if v}
     for name, path in given.items():
         check_same_setup(name, path, cfg)
+    if only is not None and only not in ONLY:
+        raise ValueError(f"argument 'only' must be one of {ONLY} or None, got {only!r}")
     unknown = [n for n in train_only if n not in BASELINES]
     if unknown:
         raise ValueError(f"argument 'train_only' must name baselines among {BASELINES}, got {unknown}")
@@ -178,6 +196,17 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
         trained = {name: train_world_model(name, cfg, out)[1] for name in train_only}
         print("trained: " + ", ".join(f"{k} -> {v}" for k, v in trained.items()))
         return {}
+    oracle = (baselines.OracleOccupancy(held_out.occupancy, rcfg, cache_dir=out / "oracle")
+              if hasattr(held_out, "occupancy") else None)
+    if only == "oracle":
+        if oracle is None:
+            raise ValueError(f"argument 'only': the oracle needs data with an exact occupancy (the synthetic "
+                             f"world), not {cfg.data.dataset}")
+        for index in tqdm(indices, desc="oracle windows", unit="window", disable=not progress):
+            sample = held_out[index]
+            oracle(sample, frame_rays(sample, device, horizons, period, ray_stride, f"window {index}")[0])
+        print(f"oracle depths of {len(indices)} windows in {out / 'oracle'} ({oracle.reused} of them there already)")
+        return {}
     uno = load_model(checkpoint, device)
     world_models, trained = {"UnO": uno}, {}
     for name in BASELINES:
@@ -187,13 +216,16 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
             world_models[name], trained[name] = train_world_model(name, cfg, out)
 
     methods, renderer_fits = {}, {}
-    if hasattr(held_out, "occupancy"):
-        methods["Oracle occupancy"] = baselines.OracleOccupancy(held_out.occupancy, rcfg)
+    if oracle is not None:
+        methods["Oracle occupancy"] = oracle
     roi = (uno.cfg.x_range, uno.cfg.y_range)
     methods["RayTracing"] = baselines.RayTracing((*roi, uno.cfg.z_range), RAYTRACING_VOXEL, rcfg.max_depth)
     learned = {name: (model, str(checkpoint) if name == "UnO" else str(given.get(name) or trained[name]))
                for name, model in world_models.items() if name != "Depth-Rendering"}
     heads = _renderers(learned, rcfg, cfg, out, device, train_set, horizons, renderer_steps, progress)
+    if only == "renderers":
+        print(f"renderers of {', '.join(heads)} in {out}")
+        return {}
     for name, model in world_models.items():
         if name == "Depth-Rendering":
             methods[name] = baselines.ExpectedDepthRendering(model, rcfg)
@@ -210,6 +242,8 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
     results = evaluate_forecasts(methods, held_out, indices, device, horizons, period, modes=modes,
                                  ray_stride=ray_stride, roi=roi, moving_fn=moving, progress=progress,
                                  ray_frame=ChallengeFrame(held_out) if cfg.data.dataset == "av2" else None)
+    if oracle is not None:
+        print(f"oracle depths: {oracle.reused} of {len(indices)} windows read from {out / 'oracle'}", flush=True)
     missing = [n for n in BASELINES if n not in world_models]
     md = write_results(out, results, split, bootstrap=paired_bootstrap(results, seed=cfg.run.seed), extra={
         "checkpoint": str(checkpoint), "renderer": dataclasses.asdict(rcfg), "renderer_fit": renderer_fits,
