@@ -98,6 +98,50 @@ def test_only_samples_inside_the_roi_are_decoded():
                                                       torch.zeros(())))
 
 
+def unfolded_head(head, logits, inside):
+    """The head as the paper draws it: the [R, N, W] map formed, then the whole CNN and the MLP."""
+    encoded = logits[..., None] * head.occupancy_encoder.weight[:, 0] + head.occupancy_encoder.bias
+    x = torch.where(inside[..., None], encoded, head.out_of_roi) + head.depth_encoding
+    return head.mlp(head.cnn(x.transpose(1, 2)).flatten(1))[:, 0]
+
+
+@pytest.mark.parametrize("preset", ["small", "paper"])
+@pytest.mark.parametrize("pattern", ["random", "all inside", "none inside", "interval"])
+def test_folded_first_convolution_matches_the_formed_map(preset, pattern, gen):
+    """The head's folded first layer gives the value and the parameter gradients of the unfolded head,
+    in float64; logits outside the ROI (here inf) are never read."""
+    cfg = RendererConfig.preset(preset)
+    head = RenderHead(cfg).double()
+    with torch.no_grad():
+        for p in head.parameters():
+            p.copy_(torch.randn(p.shape, generator=gen, dtype=torch.float64) * 0.3)
+    rays = 5
+    logits = torch.randn(rays, cfg.n_points, generator=gen, dtype=torch.float64) * 3
+    inside = {"random": torch.rand(rays, cfg.n_points, generator=gen) < 0.6,
+              "all inside": torch.ones(rays, cfg.n_points, dtype=torch.bool),
+              "none inside": torch.zeros(rays, cfg.n_points, dtype=torch.bool),
+              "interval": torch.arange(cfg.n_points)[None] < torch.tensor([[0], [1], [7], [cfg.n_points // 2],
+                                                                           [cfg.n_points - 1]])}[pattern]
+    want = unfolded_head(head, logits, inside)
+    want_grads = torch.autograd.grad(want.sum(), list(head.parameters()))
+    logits = torch.where(inside, logits, torch.full_like(logits, float("inf")))
+    got = head(logits, inside)
+    got_grads = torch.autograd.grad(got.sum(), list(head.parameters()))
+    torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-9)
+    for (name, _), g, w in zip(head.named_parameters(), got_grads, want_grads):
+        torch.testing.assert_close(g, w, rtol=1e-9, atol=1e-9, msg=name)
+
+
+def test_head_gradient_reaches_the_logits(gen):
+    cfg = RendererConfig.preset("small", n_points=40, conv_channels=(4, 3), mlp_widths=(5,), width=6)
+    head = RenderHead(cfg).double()
+    logits = torch.randn(3, 40, generator=gen, dtype=torch.float64, requires_grad=True)
+    inside = torch.rand(3, 40, generator=gen) < 0.7
+    assert torch.autograd.gradcheck(lambda lg: head(lg, inside), (logits,))
+    grad, = torch.autograd.grad(head(logits, inside).sum(), logits)
+    assert (grad[~inside] == 0).all()
+
+
 def test_chunked_rendering_matches_one_chunk(gen):
     world = WallWorld()
     head = RenderHead(RendererConfig.preset("small", chunk_rays=7)).eval()

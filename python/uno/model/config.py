@@ -105,9 +105,8 @@ class ModelConfig:
         highs = (self.x_range[1], self.y_range[1], self.z_range[1])
         centre = [(lo + hi) / 2 for lo, hi in zip(lows, highs)] + [0.0]
         half = [(hi - lo) / 2 for lo, hi in zip(lows, highs)] + [self.horizon]
-        centre = torch.tensor(centre, dtype=xyzt.dtype, device=xyzt.device)
-        half = torch.tensor(half, dtype=xyzt.dtype, device=xyzt.device)
-        return (xyzt - centre) / half
+        # Column by column with Python scalars: no host-to-device copy, so CUDA graphs can capture it.
+        return torch.stack([(xyzt[..., i] - c) / h for i, (c, h) in enumerate(zip(centre, half))], dim=-1)
 
 
 def _fail(name: str, what: str) -> None:

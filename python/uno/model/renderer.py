@@ -164,10 +164,31 @@ class RenderHead(nn.Module):
         if logits.dim() != 2 or logits.shape[1] != n or inside.shape != logits.shape:
             raise ValueError(f"RenderHead: arguments 'logits' and 'inside' must be [R, {n}], got "
                              f"{tuple(logits.shape)} and {tuple(inside.shape)}")
-        encoded = self.occupancy_encoder(logits[..., None].to(self.out_of_roi.dtype))   # [R, N, W]
-        x = torch.where(inside[..., None], encoded, self.out_of_roi) + self.depth_encoding
-        x = self.cnn(x.transpose(1, 2))                                                  # [R, C, L]
+        x = self.cnn[1:](self._first_conv(logits, inside))                               # [R, C, L]
         return self.mlp(x.flatten(1))[:, 0]
+
+    def _first_conv(self, logits: torch.Tensor, inside: torch.Tensor) -> torch.Tensor:
+        """The first convolution of the [R, W, N] map x = where(inside, l * w + b, out_of_roi) + depth
+        encoding, without forming x: x = inside * (l * w + b - out_of_roi) + (out_of_roi + depth
+        encoding), so conv(x) = a 2-channel conv of (inside * l, inside) with kernels folded through w and
+        b, minus per-position taps of inside through the folded out-of-ROI rows, plus one [C, L] map
+        shared by every ray. Same parameters and value as the unfolded layer; [R, C, L] (C the first
+        conv's channels)."""
+        conv, k, stride, dtype = self.cnn[0], self.cfg.kernel, self.cfg.stride, self.out_of_roi.dtype
+        weight = conv.weight                                                    # [C, W, k]
+        enc_w, enc_b = self.occupancy_encoder.weight[:, 0], self.occupancy_encoder.bias
+        folded = torch.stack([torch.einsum("cwk,w->ck", weight, enc_w),
+                              torch.einsum("cwk,w->ck", weight, enc_b)], dim=1)  # [C, 2, k]
+        shared = F.conv1d((self.out_of_roi + self.depth_encoding).T[None], weight, conv.bias, stride)[0]
+        rows = torch.einsum("cwk,nw->cnk", weight, self.out_of_roi)            # [C, N, k]
+        length = shared.shape[1]
+        taps = torch.arange(length, device=rows.device)[:, None] * stride + torch.arange(k, device=rows.device)
+        per_position = rows[:, taps, torch.arange(k, device=rows.device)]      # [C, L, k]: rows[c, s j + t, t]
+        mask = inside.to(dtype)
+        pair = torch.stack([torch.where(inside, logits.to(dtype), torch.zeros((), dtype=dtype,
+                                                                              device=logits.device)), mask], 1)
+        out = F.conv1d(pair, folded, None, stride)                              # [R, C, L]
+        return out - torch.einsum("rlk,clk->rcl", mask.unfold(1, k, stride), per_position) + shared
 
     def read_depth(self, logits: torch.Tensor, inside: torch.Tensor) -> torch.Tensor:
         """Depth [R] (m, float32) clamped to the samples' reach [0, ``max_depth``], so a poorly trained head
