@@ -174,6 +174,24 @@ def test_each_method_predicts_once_and_both_protocols_score_those_depths(gen):
         assert res[mode]["long"]["average"]["L1"] == pytest.approx(1.0, abs=1e-5)
 
 
+def test_both_protocols_at_once_give_each_protocols_own_numbers(gen):
+    """The clouds' NFCD and CD are computed once for both protocols: the same numbers as each run alone,
+    per horizon; origins spread 30 m (some rays leave the near field) so that the protocols' L1 differ."""
+    samples = [ray_sample(gen, 80, sweeps=2, dt=0.6, origins=torch.rand(80, 3, generator=gen) * 30, index=i)
+               for i in range(2)]
+
+    def noisy(s, r):
+        return (r["depth"] * (1 + 0.3 * torch.sin(torch.arange(r["depth"].shape[0])))).clamp(min=0)
+
+    both = evaluate({"noisy": noisy}, samples)
+    for mode in ("evalkit", "4d-occ"):
+        alone = evaluate({"noisy": noisy}, samples, modes=(mode,))[mode]["noisy"]
+        assert both[mode]["noisy"]["per_horizon"] == alone["per_horizon"]
+        assert both[mode]["noisy"]["breakdown"] == alone["breakdown"]
+    assert both["evalkit"]["noisy"]["average"]["CD"] == both["4d-occ"]["noisy"]["average"]["CD"]
+    assert both["evalkit"]["noisy"]["average"]["L1"] != both["4d-occ"]["noisy"]["average"]["L1"]
+
+
 def test_a_frame_with_no_scored_ray_is_reported(gen):
     """The 1.2 s sweep's returns all lie within 1 cm of the sensor: 4d-occ scores none of them, and says so."""
     depth = torch.where(torch.arange(40) % 2 == 0, torch.tensor(10.0), torch.tensor(0.005))

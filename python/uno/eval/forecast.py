@@ -84,8 +84,10 @@ BREAKDOWN_METRICS = ("AbsRel", "L1")
 """Metrics of the breakdown groups: per-ray errors (a group's rays are part of a cloud, so no CD of their own)."""
 
 
-def _frame(mode: str, rays: Dict[str, torch.Tensor], sel: torch.Tensor, depth: torch.Tensor, clouds: bool = True):
-    """A frame's metrics on the rays ``sel``; only the per-ray errors (L1, AbsRel) unless ``clouds``."""
+def _frame(mode: str, rays: Dict[str, torch.Tensor], sel: torch.Tensor, depth: torch.Tensor, clouds: bool = True,
+           distances: Optional[Dict[str, float]] = None):
+    """A frame's metrics on the rays ``sel``; only the per-ray errors (L1, AbsRel) unless ``clouds``
+    (``distances``: the frame's NFCD and CD when another protocol already computed them)."""
     if not sel.any():
         return None
     o, u, d_gt, d_pred = rays["origins"][sel], rays["directions"][sel], rays["depth"][sel], depth[sel]
@@ -93,10 +95,10 @@ def _frame(mode: str, rays: Dict[str, torch.Tensor], sel: torch.Tensor, depth: t
         if not clouds:
             l1, absrel = depth_errors(d_gt, d_pred)
             return {"L1": l1, "AbsRel": absrel}
-        return frame_metrics_evalkit(o, u, d_gt, d_pred)
+        return frame_metrics_evalkit(o, u, d_gt, d_pred, distances=distances)
     if not clouds:
         return ray_errors_4docc(o, u, d_gt, d_pred)
-    return frame_metrics_4docc(o, u, d_gt, d_pred)
+    return frame_metrics_4docc(o, u, d_gt, d_pred, distances=distances)
 
 
 def frame_rays(sample: Dict, device, horizons: Sequence[float], period_s: float, ray_stride: int,
@@ -159,13 +161,17 @@ def evaluate_forecasts(methods: Dict[str, DepthMethod], dataset, indices: Sequen
                     raise ValueError(f"method {row!r} returned depths of shape {tuple(depth.shape)} (finite?) "
                                      f"for {rays['depth'].shape[0]} rays of window {index}")
                 depth = depth.to(rays["depth"].dtype)
+                distances = {}  # {horizon: NFCD and CD}: the same clouds in both protocols, computed once
                 for mode in modes:
                     row_acc, window = acc[mode].setdefault(row, {}), MetricAccumulator()
                     for label, sweep in chosen.items():
                         in_sweep = rays["sweep"] == sweep
                         for group, mask in groups.items():
                             whole = group == "all"
-                            metrics = _frame(mode, scored, in_sweep & mask, depth, clouds=whole)
+                            metrics = _frame(mode, scored, in_sweep & mask, depth, clouds=whole,
+                                             distances=distances.get(label) if whole else None)
+                            if whole and metrics is not None:
+                                distances.setdefault(label, {k: metrics[k] for k in ("NFCD", "CD")})
                             row_acc.setdefault(group, MetricAccumulator(METRICS if whole else BREAKDOWN_METRICS)
                                                ).add(label, metrics)
                             if group == "all":

@@ -162,14 +162,29 @@ def _unit(v: torch.Tensor, name: str) -> torch.Tensor:
     return v / norm
 
 
+def ray_cloud_distances(origins: torch.Tensor, unit: torch.Tensor, gt_depth: torch.Tensor,
+                        pred_depth: torch.Tensor, box: Sequence[float] = NEAR_FIELD,
+                        backend: Optional[str] = None) -> Dict[str, float]:
+    """{"NFCD", "CD"} (m^2) between the points o_i + d_i u_i and o_i + d^_i u_i of the rays with a return
+    (gt_depth > 0); unit directions. Both protocols score a frame's clouds this way, so a caller scoring one
+    prediction in both computes it once (the ``distances`` argument of the frame metrics)."""
+    present = gt_depth > 0
+    gt_points = (origins + unit * gt_depth[:, None])[present]
+    pred_points = (origins + unit * pred_depth[:, None])[present]
+    return {"NFCD": near_field_chamfer_distance(gt_points, pred_points, box, backend),
+            "CD": chamfer_distance(gt_points, pred_points, backend)}
+
+
 def frame_metrics_evalkit(origins: torch.Tensor, directions: torch.Tensor, gt_depth: torch.Tensor,
                           pred_depth: torch.Tensor, box: Sequence[float] = NEAR_FIELD,
-                          backend: Optional[str] = None) -> Dict[str, float]:
+                          backend: Optional[str] = None,
+                          distances: Optional[Dict[str, float]] = None) -> Dict[str, float]:
     """``evalkit`` metrics of one frame: a predicted depth per given query ray.
 
     Args:
         origins [N, 3] sensor origins (m), directions [N, 3] ray directions (normalised here),
-        gt_depth [N] and pred_depth [N] depths along them (m).
+        gt_depth [N] and pred_depth [N] depths along them (m); ``distances`` this frame's
+        ``ray_cloud_distances`` when already computed.
     Returns: {"NFCD", "CD" (m^2), "AbsRel" (fraction), "L1" (m)}.
     """
     _check_points("origins", origins)
@@ -177,11 +192,9 @@ def frame_metrics_evalkit(origins: torch.Tensor, directions: torch.Tensor, gt_de
     if not torch.isfinite(pred_depth).all():
         raise ValueError("argument 'pred_depth' must be finite, got non-finite values")
     l1, absrel = depth_errors(gt_depth, pred_depth)
-    unit = _unit(directions, "directions")
-    gt_points = origins + unit * gt_depth[:, None]
-    pred_points = origins + unit * pred_depth[:, None]
-    return {"NFCD": near_field_chamfer_distance(gt_points, pred_points, box, backend),
-            "CD": chamfer_distance(gt_points, pred_points, backend), "AbsRel": absrel, "L1": l1}
+    if distances is None:
+        distances = ray_cloud_distances(origins, _unit(directions, "directions"), gt_depth, pred_depth, box, backend)
+    return {**distances, "AbsRel": absrel, "L1": l1}
 
 
 CLAMP_TOLERANCE = 0.02
@@ -228,7 +241,9 @@ def clamp_rays(origins: torch.Tensor, directions: torch.Tensor, depth: torch.Ten
     point = o + u * d[:, None]
     inner = _inside(point, box)
     outside_origin = ~_inside(o, box, CLAMP_TOLERANCE)
-    entry = torch.where(outside_origin, _first_plane(o, u, box), torch.zeros_like(d))
+    entry = torch.zeros_like(d)
+    if outside_origin.any():  # only those rays search for their entry (sensors inside the box need none)
+        entry[outside_origin] = _first_plane(o[outside_origin], u[outside_origin], box)
     hits = inner | torch.isfinite(entry)
     start = torch.where(inner, torch.zeros_like(d), entry)
     end = torch.where(inner, d, torch.maximum(d, torch.where(hits, entry, d)))
@@ -275,12 +290,14 @@ def ray_errors_4docc(origins: torch.Tensor, directions: torch.Tensor, gt_depth: 
 
 def frame_metrics_4docc(origins: torch.Tensor, directions: torch.Tensor, gt_depth: torch.Tensor,
                         pred_depth: torch.Tensor, box: Sequence[float] = NEAR_FIELD,
-                        backend: Optional[str] = None) -> Optional[Dict[str, float]]:
+                        backend: Optional[str] = None,
+                        distances: Optional[Dict[str, float]] = None) -> Optional[Dict[str, float]]:
     """``4d-occ`` metrics of one frame whose predictions were made on its GT rays (same index).
 
     Args: origins [N, 3] each ray's own origin (m), directions [N, 3] (normalised here), gt_depth [N] and
     pred_depth [N] (m) along them. CD and NFCD between the points o_i + d_i u_i and o_i + d^_i u_i (rays
-    with a return at their origin left out); L1 and AbsRel by ``ray_errors_4docc``.
+    with a return at their origin left out: ``ray_cloud_distances``, or ``distances`` when given); L1 and
+    AbsRel by ``ray_errors_4docc``.
     Returns {"NFCD", "CD" (m^2), "AbsRel" (fraction), "L1" (m), "rays"} or None when no ray is scored.
     """
     _check_points("origins", origins)
@@ -291,11 +308,9 @@ def frame_metrics_4docc(origins: torch.Tensor, directions: torch.Tensor, gt_dept
     errors = ray_errors_4docc(origins, unit, gt_depth, pred_depth, box)
     if errors is None:
         return None
-    present = gt_depth > 0
-    gt_points = (origins + unit * gt_depth[:, None])[present]
-    pred_points = (origins + unit * pred_depth[:, None])[present]
-    return {"NFCD": near_field_chamfer_distance(gt_points, pred_points, box, backend),
-            "CD": chamfer_distance(gt_points, pred_points, backend), **errors}
+    if distances is None:
+        distances = ray_cloud_distances(origins, unit, gt_depth, pred_depth, box, backend)
+    return {**distances, **errors}
 
 
 def spherical_angles(vectors: torch.Tensor) -> torch.Tensor:
