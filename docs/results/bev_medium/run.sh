@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# The GPU results run of issue 15 (BEV semantic occupancy, python/uno/configs/bev/medium.yaml): the four medium
+# world models of docs/results/synthetic_medium (UnO, Unbalanced UnO, Free-Space- and Depth-Rendering: 1500
+# steps of batch 1, same data and schedule) are the pre-trainings; on one GPU, side by side, UnO fine-tuned and
+# frozen, ImplicitO and MP3 from scratch at 1, 10, 100, 1000 and all labelled frames (Fig. 3), and each
+# pre-training fine-tuned frozen on 100 frames (Table 2's BEV columns); every run early-stopped on the labelled
+# validation logs, then evaluated on the main grid (0.4 m over 80 m x 80 m, t = 0, 0.5, ..., 3 s). Run from the
+# repository root:   bash docs/results/bev_medium/run.sh [OUT]        (OUT default runs/bev_medium)
+# CKPT (default runs/m/ckpt) holds the world models' evaluation checkpoints (uno.pt, unbalanced.pt,
+# free_space_rendering.pt, depth_rendering.pt); they are copied to OUT/pretrain/<method>/checkpoint.pt.
+# Each process stops cleanly at its first validation after MINUTES (default 7) and the same command run
+# again on the same OUT goes on (finished runs are skipped, the others resume from their checkpoints);
+# the report (OUT/bev_results.md, .json, fig3_bev_map.png) covers whatever has finished.
+# INSTALL=0 skips the install (WHEEL=path installs a wheel built before instead of building).
+set -euo pipefail
+OUT=${1:-runs/bev_medium}
+CKPT=${CKPT:-runs/m/ckpt}
+MINUTES=${MINUTES:-7}
+PY=${PY:-python}
+export PYTHONUNBUFFERED=1
+start=$(date +%s)
+if [ "${INSTALL:-1}" = 1 ]; then
+  if [ -n "${WHEEL:-}" ]; then "$PY" -m pip install -q --no-deps --force-reinstall "$WHEEL"
+  else UNO_WITH_CUDA=ON "$PY" -m pip install -q --no-build-isolation --no-deps .; fi
+fi
+for pair in uno=uno unbalanced=unbalanced fsr=free_space_rendering dr=depth_rendering; do
+  method=${pair%%=*}; file=$CKPT/${pair#*=}.pt
+  [ -f "$file" ] || { echo "missing $file: train it with docs/results/synthetic_medium/run.sh"; exit 2; }
+  mkdir -p "$OUT/pretrain/$method"
+  [ -f "$OUT/pretrain/$method/checkpoint.pt" ] || cp "$file" "$OUT/pretrain/$method/checkpoint.pt"
+done
+# Render the synthetic logs once before the processes start (they share the cache).
+"$PY" -c 'from uno.train.finetune import load_finetune_config, cached_dataset
+cfg = load_finetune_config("medium", ["data.num_workers=16"])
+print(len(cached_dataset(None, cfg.data, cfg.run.seed)), "labelled windows cached", flush=True)'
+F=(--config medium --override data.num_workers=2 --minutes "$MINUTES")
+pids=()
+for stage in "finetune uno" "finetune uno_frozen" "finetune implicito" "finetune mp3" "ablation unbalanced" \
+             "ablation fsr" "ablation dr"; do
+  read -r -a words <<< "$stage"
+  log=$OUT/${words[0]}_${words[1]}.log
+  "$PY" -m uno.jobs.bev_results "${words[@]}" --out "$OUT" "${F[@]}" > "$log" 2>&1 & pids+=($!)
+done
+failed=0
+for pid in "${pids[@]}"; do wait "$pid" || failed=1; done
+for log in "$OUT"/*.log; do echo "== $log"; tail -n 3 "$log"; done
+"$PY" -m uno.jobs.bev_results report --out "$OUT"
+echo "done in $(( $(date +%s) - start )) s on $(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null || echo cpu)"
+exit $failed
