@@ -227,25 +227,40 @@ def test_a_log_without_annotations_asked_for_labels(tmp_path):
 def test_results_report_collects_runs_into_tables_and_the_figure(tmp_path):
     from uno.jobs.bev_results import main
 
-    def fake(run, frames, m):
+    from uno.eval.bev_metrics import BevMetrics
+
+    def per_window(sharp):  # four windows of 50 points, scores 'sharp' towards the labels
+        g, metrics = torch.Generator().manual_seed(0), BevMetrics(["vehicle"], [0.0])
+        for _ in range(4):
+            labels = torch.rand(1, 50, 1, generator=g) < 0.3
+            metrics.add((sharp * labels + (1 - sharp) * torch.rand(1, 50, 1, generator=g)).double(), labels)
+        return metrics.summary()["per_window"]
+
+    def fake(run, frames, m, sharp=None):
         run.mkdir(parents=True)
         (run / "finetune.json").write_text(json.dumps({"labelled_frames": frames, "best_step": 300, "last_step": 800,
                                                        "early_stopped": True, "wall_s": 12.0}))
+        scored = {} if sharp is None else {"windows": [0, 5, 10, 15], "per_window": per_window(sharp)}
         (run / "bev_eval_small.json").write_text(json.dumps({"mAP": m, "soft_iou": m / 2, "grid": {"name": "small"},
-                                                             "device": "NVIDIA H100"}))
+                                                             "device": "NVIDIA H100", **scored}))
 
-    for method, base in (("uno", 0.3), ("implicito", 0.1), ("mp3", 0.05)):
+    for method, base, sharp in (("uno", 0.3, 0.8), ("implicito", 0.1, 0.0), ("mp3", 0.05, None)):
         for frames, name in ((1, "1"), (10, "10"), (1400, "all")):
-            fake(tmp_path / "runs" / method / name, frames, base + frames / 10_000)
+            fake(tmp_path / "runs" / method / name, frames, base + frames / 10_000, sharp if name == "10" else None)
     fake(tmp_path / "runs" / "uno_frozen" / "100", 100, 0.4)
     fake(tmp_path / "runs" / "ablation" / "fsr", 100, 0.2)
     main(["report", "--out", str(tmp_path)])
     result = json.loads((tmp_path / "bev_results.json").read_text())
     assert [r["frames"] for r in result["fig3"]["UnO"]] == [1, 10, 1400]
-    assert result["table2_bev"] == {"UnO": {"mAP": 0.4, "soft_iou": 0.2, "grid": "small"},
-                                    "Free-Space-Rendering": {"mAP": 0.2, "soft_iou": 0.1, "grid": "small"}}
-    assert "| ImplicitO | 10 | 10.1 | 5.1 | 300 | 800 | True | 12 | NVIDIA H100 | small |" in \
-        (tmp_path / "bev_results.md").read_text()
+    assert result["table2_bev"] == {
+        "UnO": {"mAP": 0.4, "soft_iou": 0.2, "grid": "small", "mAP_difference_to_uno": None},
+        "Free-Space-Rendering": {"mAP": 0.2, "soft_iou": 0.1, "grid": "small", "mAP_difference_to_uno": None}}
+    lo, hi = result["fig3"]["ImplicitO"][1]["mAP_difference_to_uno"]  # at 10 frames: noise against sharp scores
+    assert lo <= hi < 0
+    md = (tmp_path / "bev_results.md").read_text()
+    assert f"| ImplicitO | 10 | 10.1 | [{100 * lo:+.1f}, {100 * hi:+.1f}] | 5.1 | 300 | 800 | True | 12 | NVIDIA H100 | " \
+           "small |" in md
+    assert "| ImplicitO | 1 | 10.0 | - | 5.0 |" in md and "| UnO | 10 | 30.1 | - |" in md
     assert (tmp_path / "fig3_bev_map.png").stat().st_size > 10_000
     with pytest.raises(FileNotFoundError, match="pretrain uno"):
         main(["finetune", "uno", "--out", str(tmp_path)])

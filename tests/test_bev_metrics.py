@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from uno.eval.bev_metrics import BevMetrics, average_precision, fmt, histograms, soft_iou
+from uno.eval.bev_metrics import BevMetrics, average_precision, fmt, histograms, paired_bootstrap, soft_iou
 
 
 def sweep_ap(scores, labels):
@@ -109,3 +109,61 @@ def test_a_class_without_positives_is_left_out_of_the_mean_not_nan():
     assert s["per_class"]["cyclist"]["ap"] is None
     assert s["mAP"] == pytest.approx(0.3)
     assert s["per_class"]["cyclist"]["soft_iou"] == 0.0
+
+
+def scored_windows(seed, count, sharp):
+    """``count`` windows of one class at one time: 60 points, 30% positive, scores noisy around the labels
+    (``sharp`` near 1: a good model; 0: scores unrelated to the labels)."""
+    g = torch.Generator().manual_seed(seed)
+    out = []
+    for _ in range(count):
+        labels = torch.rand(1, 60, 1, generator=g) < 0.3
+        noise = torch.rand(1, 60, 1, generator=g, dtype=torch.float64)
+        out.append(((sharp * labels.double() + (1 - sharp) * noise).clamp(0, 1), labels))
+    return out
+
+
+def summary_of(windows):
+    m = BevMetrics(["vehicle"], [0.0])
+    for scores, labels in windows:
+        m.add(scores, labels)
+    return m.summary()
+
+
+def test_paired_bootstrap_matches_resampling_the_raw_scores():
+    """Each resample's mAP, recomputed in the test by a direct sweep over the raw scores of the resampled
+    windows (the same draws), gives the same percentile interval; differences are paired."""
+    good, noisy = scored_windows(1, 6, 0.6), scored_windows(1, 6, 0.0)
+    result = paired_bootstrap({"good": summary_of(good)["per_window"], "noisy": summary_of(noisy)["per_window"]},
+                              "good", samples=40, seed=3)
+    picks = np.random.default_rng(3).integers(0, 6, size=(40, 6))
+
+    def resampled_ap(windows, pick):
+        return sweep_ap(torch.cat([windows[i][0].flatten() for i in pick]).numpy(),
+                        torch.cat([windows[i][1].flatten() for i in pick]).numpy())
+
+    ap_good = np.array([resampled_ap(good, p) for p in picks])
+    ap_noisy = np.array([resampled_ap(noisy, p) for p in picks])
+    np.testing.assert_allclose(result["models"]["good"]["mAP"], np.percentile(ap_good, [2.5, 97.5]), atol=1e-12)
+    np.testing.assert_allclose(result["models"]["noisy"]["mAP_difference"],
+                               np.percentile(ap_noisy - ap_good, [2.5, 97.5]), atol=1e-12)
+    assert result["models"]["good"]["mAP_difference"] == [0.0, 0.0]
+    assert result["models"]["noisy"]["mAP_difference"][1] < 0 and result["windows"] == 6
+
+
+def test_per_window_records_add_up_to_the_pooled_metrics():
+    windows = scored_windows(2, 4, 0.3)
+    s = summary_of(windows)
+    hist = torch.tensor(s["per_window"]["hist"]).sum(0)[0]
+    assert average_precision(hist[0], hist[1]) == pytest.approx(s["mAP"], abs=1e-12)
+    same = paired_bootstrap({"a": summary_of(windows[:1] * 3)["per_window"]}, "a", samples=20)
+    point = summary_of(windows[:1])["mAP"]
+    assert same["models"]["a"]["mAP"] == pytest.approx([point, point])  # identical windows: no spread
+
+
+def test_paired_bootstrap_needs_the_same_windows_and_a_known_reference():
+    a, b = summary_of(scored_windows(0, 3, 0.5))["per_window"], summary_of(scored_windows(0, 2, 0.5))["per_window"]
+    with pytest.raises(ValueError, match="the same windows"):
+        paired_bootstrap({"a": a, "b": b}, "a")
+    with pytest.raises(ValueError, match="'reference' 'c' is not among"):
+        paired_bootstrap({"a": a}, "c")

@@ -17,10 +17,15 @@ None as "n/a"; JSON writes null.
 
 Scores are accumulated in histograms (101 bins per class and time), so any number of windows streams
 through in constant memory and the result equals a direct threshold sweep over all points.
+
+Intervals: ``summary()["per_window"]`` keeps each window's histograms and sums (pooled over times), and
+``paired_bootstrap`` resamples windows (the same resamples for every model scored on those windows) into
+95% percentile intervals of each model's mAP and Soft-IoU and of their differences to a reference model.
 """
 
 from typing import Dict, List, Optional, Sequence
 
+import numpy as np
 import torch
 
 THRESHOLDS = torch.arange(101, dtype=torch.float64) / 100
@@ -69,6 +74,7 @@ class BevMetrics:
         self.classes, self.times = list(classes), [float(t) for t in times]
         self.hist = torch.zeros(len(self.classes), len(self.times), 2, 101, dtype=torch.int64)
         self.sums = torch.zeros(len(self.classes), len(self.times), 3, dtype=torch.float64)
+        self.window_hist, self.window_sums = [], []  # per window: [C, 2, 101] and [C, 3], over its times
 
     def add(self, scores: torch.Tensor, labels: torch.Tensor) -> None:
         """scores [T, N, C] probabilities and labels [T, N, C] bool of one window at the T times."""
@@ -78,11 +84,14 @@ class BevMetrics:
                              f"{tuple(labels.shape)} must both be [times {len(self.times)}, N, classes "
                              f"{len(self.classes)}]")
         p, y = scores.detach().double(), labels.bool()
-        for c in range(len(self.classes)):
-            for t in range(len(self.times)):
-                self.hist[c, t] += histograms(p[t, :, c], y[t, :, c])
+        hist = torch.stack([torch.stack([histograms(p[t, :, c], y[t, :, c]) for t in range(len(self.times))])
+                            for c in range(len(self.classes))])                        # [C, T, 2, 101]
         yf = y.double()
-        self.sums += torch.stack([(p * yf).sum(1), p.sum(1), yf.sum(1)], -1).permute(1, 0, 2).cpu()
+        sums = torch.stack([(p * yf).sum(1), p.sum(1), yf.sum(1)], -1).permute(1, 0, 2).cpu()  # [C, T, 3]
+        self.hist += hist
+        self.sums += sums
+        self.window_hist.append(hist.sum(1))
+        self.window_sums.append(sums.sum(1))
 
     def summary(self) -> Dict:
         """``{"mAP", "soft_iou", "per_class": {c: {"ap", "soft_iou", "positives", "points", "per_time":
@@ -102,7 +111,51 @@ class BevMetrics:
                            "soft_iou": _mean([per_class[n]["per_time"][t]["soft_iou"] for n in self.classes])}
         return {"mAP": _mean([per_class[n]["ap"] for n in self.classes]),
                 "soft_iou": _mean([per_class[n]["soft_iou"] for n in self.classes]),
-                "per_class": per_class, "per_time": per_time}
+                "per_class": per_class, "per_time": per_time,
+                "per_window": {"hist": [h.tolist() for h in self.window_hist],
+                               "sums": [v.tolist() for v in self.window_sums]}}
+
+
+def _pooled(hist: np.ndarray, sums: np.ndarray) -> tuple:
+    """(mAP, Soft-IoU) of histograms [C, 2, 101] and sums [C, 3] pooled over some windows (NaN: undefined)."""
+    aps = [average_precision(torch.from_numpy(h[0]), torch.from_numpy(h[1])) for h in hist]
+    ious = [soft_iou(torch.from_numpy(v)) for v in sums]
+    m, i = _mean(aps), _mean(ious)
+    return (np.nan if m is None else m), (np.nan if i is None else i)
+
+
+def paired_bootstrap(per_window: Dict[str, Dict], reference: str, samples: int = 1000, seed: int = 0) -> Dict:
+    """Paired bootstrap over windows of mAP and Soft-IoU: ``per_window`` {model: ``summary()["per_window"]``}
+    of models scored on the same windows. Returns {"samples", "windows", "reference", "models": {name:
+    {"mAP": [lo, hi], "soft_iou": [lo, hi], "mAP_difference": [lo, hi], "soft_iou_difference": [lo, hi]}}}:
+    95% percentile intervals, differences to ``reference`` (None where undefined in every resample)."""
+    if reference not in per_window:
+        raise ValueError(f"argument 'reference' {reference!r} is not among the models {sorted(per_window)}")
+    hist = {n: np.asarray(v["hist"], np.int64) for n, v in per_window.items()}
+    sums = {n: np.asarray(v["sums"], np.float64) for n, v in per_window.items()}
+    windows = hist[reference].shape[0]
+    for n, h in hist.items():
+        if h.shape[0] != windows or sums[n].shape[0] != windows:
+            raise ValueError(f"model {n!r} was scored on {h.shape[0]} windows, {reference!r} on {windows}: "
+                             f"a paired bootstrap needs the same windows")
+    if windows == 0:
+        raise ValueError("argument 'per_window' holds no window")
+    picks = np.random.default_rng(seed).integers(0, windows, size=(samples, windows))
+    values = {n: np.empty((samples, 2)) for n in hist}
+    for b, pick in enumerate(picks):
+        counts = np.bincount(pick, minlength=windows).astype(np.float64)
+        for n in hist:
+            values[n][b] = _pooled(np.tensordot(counts, hist[n], axes=1).round().astype(np.int64),
+                                   np.tensordot(counts, sums[n], axes=1))
+
+    def interval(x):
+        x = x[np.isfinite(x)]
+        return [float(v) for v in np.percentile(x, [2.5, 97.5])] if len(x) else None
+
+    return {"samples": samples, "windows": windows, "reference": reference, "models": {
+        n: {"mAP": interval(v[:, 0]), "soft_iou": interval(v[:, 1]),
+            "mAP_difference": interval(v[:, 0] - values[reference][:, 0]),
+            "soft_iou_difference": interval(v[:, 1] - values[reference][:, 1])} for n, v in values.items()}}
 
 
 def _mean(values: List[Optional[float]]) -> Optional[float]:

@@ -128,7 +128,7 @@ def report(out: Path) -> Dict:
 
     from uno.eval.bev_metrics import fmt
 
-    rows = {}
+    rows, windows = {}, {}  # windows: {budget: {label: per-window records}} for the paired intervals
     for method, (label, _, _) in FINETUNE.items():
         for run in sorted((out / "runs" / method).glob("*"), key=lambda r: (not r.name.isdigit(), int(r.name)
                                                                              if r.name.isdigit() else 0)):
@@ -141,33 +141,65 @@ def report(out: Path) -> Dict:
                                                    "best_step": f["best_step"], "last_step": f["last_step"],
                                                    "early_stopped": f["early_stopped"], "grid": e["grid"]["name"],
                                                    "train_wall_s": f["wall_s"], "device": e["device"]})
-    ablation = {}
+                if "per_window" in e:
+                    windows.setdefault(budget, {})[label] = (e["windows"], e["per_window"])
+    ablation, ablation_windows = {}, {}
     for method, label in PRETRAIN.items():
         evals = sorted(_ablation_run(out, method).glob("bev_eval_*.json"))
         if evals:
             e = json.loads(evals[0].read_text())
             ablation[label] = {"mAP": e["mAP"], "soft_iou": e["soft_iou"], "grid": e["grid"]["name"]}
+            if "per_window" in e:
+                ablation_windows[label] = (e["windows"], e["per_window"])
+    for label, rs in rows.items():
+        for r in rs:
+            r["mAP_difference_to_uno"] = _difference(windows.get(r["budget"], {}), label, "UnO")
+    for label, r in ablation.items():
+        r["mAP_difference_to_uno"] = _difference(ablation_windows, label, "UnO")
     result = {"fig3": rows, "table2_bev": ablation}
     (out / "bev_results.json").write_text(json.dumps(result, indent=2))
     lines = ["# BEV semantic occupancy (synthetic held-out logs)", "",
              "## mAP / Soft-IoU against labelled frames (Fig. 3 shape)", "",
-             "| method | labelled frames | mAP | Soft-IoU | best step | steps run | early-stopped | train s | device | grid |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| method | labelled frames | mAP | mAP - UnO's [95%] | Soft-IoU | best step | steps run | early-stopped | "
+             "train s | device | grid |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for label, rs in rows.items():
         for r in rs:
-            lines.append(f"| {label} | {r['frames']} | {fmt(r['mAP'])} | {fmt(r['soft_iou'])} | {r['best_step']} | "
+            lines.append(f"| {label} | {r['frames']} | {fmt(r['mAP'])} | {_span(r['mAP_difference_to_uno'])} | "
+                         f"{fmt(r['soft_iou'])} | {r['best_step']} | "
                          f"{r['last_step']} | {r['early_stopped']} | {r['train_wall_s']:.0f} | {r['device']} | "
                          f"{r['grid']} |")
     lines += ["", f"## Pre-training procedures, fine-tuned frozen on {ABLATION_BUDGET} frames (Table 2's BEV columns)",
-              "", "| pre-training | mAP | Soft-IoU | grid |", "|---|---|---|---|"]
+              "", "| pre-training | mAP | mAP - UnO's [95%] | Soft-IoU | grid |", "|---|---|---|---|---|"]
     for label, r in ablation.items():
-        lines.append(f"| {label} | {fmt(r['mAP'])} | {fmt(r['soft_iou'])} | {r['grid']} |")
+        lines.append(f"| {label} | {fmt(r['mAP'])} | {_span(r['mAP_difference_to_uno'])} | {fmt(r['soft_iou'])} | "
+                     f"{r['grid']} |")
+    lines += ["", "Intervals: paired bootstrap over the evaluated windows (1000 resamples, "
+              "`uno.eval.bev_metrics.paired_bootstrap`), against UnO fine-tuned at the same budget (Fig. 3) or "
+              "UnO's pre-training (Table 2); percentage points; '-' for UnO itself or runs on other windows."]
     (out / "bev_results.md").write_text("\n".join(lines) + "\n")
     plot_label_curve(out / "fig3_bev_map.png", {label: [(r["frames"], r["mAP"]) for r in rs]
                                                  for label, rs in rows.items()},
                      title="BEV semantic occupancy, synthetic held-out logs")
     print("\n".join(lines))
     return result
+
+
+def _difference(scored: Dict[str, tuple], label: str, reference: str) -> Optional[List[float]]:
+    """95% paired-bootstrap interval of ``label``'s mAP minus ``reference``'s over their common evaluation
+    windows; None for the reference itself, when either is missing or they were scored on other windows."""
+    from uno.eval.bev_metrics import paired_bootstrap
+
+    if label == reference or label not in scored or reference not in scored:
+        return None
+    (mine, records), (theirs, ref_records) = scored[label], scored[reference]
+    if mine != theirs:
+        return None
+    return paired_bootstrap({label: records, reference: ref_records}, reference)["models"][label]["mAP_difference"]
+
+
+def _span(interval: Optional[List[float]]) -> str:
+    return "-" if interval is None else f"[{100 * interval[0]:+.1f}, {100 * interval[1]:+.1f}]"
 
 
 def _jobs(stage: str, method: Optional[str], out: Path, budgets: Sequence[str]) -> List[tuple]:
