@@ -188,14 +188,19 @@ def recall_per_class(scores: np.ndarray, labels: np.ndarray, num_classes: int,
     return out
 
 
-def score_histograms(scores: np.ndarray, labels: np.ndarray, num_classes: int) -> np.ndarray:
+def score_histograms(scores, labels, num_classes: int) -> np.ndarray:
     """int64 [num_classes + 1, len(SCORE_BINS) - 1]: row 0 counts the negatives' scores per bin, row c + 1
-    the positives of class c (labels as ``point_labels``; not-evaluated points are left out)."""
-    bins = np.clip(np.searchsorted(SCORE_BINS, scores, side="right") - 1, 0, len(SCORE_BINS) - 2)
-    rows = np.where(labels >= 0, labels + 1, 0)
+    the positives of class c (labels as ``point_labels``; not-evaluated points are left out). Scores and
+    labels [N] are numpy arrays or tensors on any device (binned there, in float64)."""
+    scores = torch.as_tensor(scores).double().flatten()
+    labels = torch.as_tensor(labels, device=scores.device).flatten()
+    edges = torch.as_tensor(SCORE_BINS, device=scores.device)
+    bins = (torch.bucketize(scores, edges, right=True) - 1).clamp(0, len(SCORE_BINS) - 2)
     keep = labels >= NEGATIVE
+    rows = torch.where(labels >= 0, labels + 1, torch.zeros_like(labels))
     flat = rows[keep] * (len(SCORE_BINS) - 1) + bins[keep]
-    return np.bincount(flat, minlength=(num_classes + 1) * (len(SCORE_BINS) - 1)).reshape(num_classes + 1, -1)
+    counts = torch.bincount(flat, minlength=(num_classes + 1) * (len(SCORE_BINS) - 1))
+    return counts.cpu().numpy().astype(np.int64).reshape(num_classes + 1, -1)
 
 
 def binned_operating_point(hist: np.ndarray, precision: float) -> Tuple[float, np.ndarray]:
@@ -276,11 +281,13 @@ def evaluate_recall(predictors: Dict[str, PredictorFactory], dataset, indices: S
         where = f"window {index} (log {meta.get('log_id', '?')}, t' = {meta.get('timestamp_ns', '?')})"
         per_time = window_points(sample, cfg, device, where)
         queries = torch.cat([q for q, _ in per_time])
-        labels.append(torch.cat([y for _, y in per_time]).cpu().numpy())
+        window_labels = torch.cat([y for _, y in per_time])
+        labels.append(window_labels.cpu().numpy())
         for name, factory in predictors.items():
             predict = factory(sample)
-            scores[name].append(torch.cat([predict(q) for q in queries.split(cfg.chunk)]).float().cpu().numpy())
-            histograms[name].append(score_histograms(scores[name][-1], labels[-1], len(class_names)))
+            window_scores = torch.cat([predict(q) for q in queries.split(cfg.chunk)]).float()
+            histograms[name].append(score_histograms(window_scores, window_labels, len(class_names)))
+            scores[name].append(window_scores.cpu().numpy())
     labels = np.concatenate(labels)
     positive = labels >= 0
     if not positive.any():
