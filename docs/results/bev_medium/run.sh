@@ -8,14 +8,17 @@
 # repository root:   bash docs/results/bev_medium/run.sh [OUT]        (OUT default runs/bev_medium)
 # CKPT (default runs/m/ckpt) holds the world models' evaluation checkpoints (uno.pt, unbalanced.pt,
 # free_space_rendering.pt, depth_rendering.pt); they are copied to OUT/pretrain/<method>/checkpoint.pt.
-# Each process stops cleanly at its first validation after MINUTES (default 7) and the same command run
-# again on the same OUT goes on (finished runs are skipped, the others resume from their checkpoints);
+# Every job stops cleanly at its first validation once MINUTES (default 7) have passed since the jobs
+# started, and the same command run again on the same OUT goes on (finished runs are skipped, the others
+# resume from their checkpoints); JOBS (default 8) runs at a time;
 # the report (OUT/bev_results.md, .json, fig3_bev_map.png) covers whatever has finished.
 # INSTALL=0 skips the install (WHEEL=path installs a wheel built before instead of building).
 set -euo pipefail
 OUT=${1:-runs/bev_medium}
 CKPT=${CKPT:-runs/m/ckpt}
 MINUTES=${MINUTES:-7}
+FT_CONFIG=${FT_CONFIG:-medium}  # FT_CONFIG=small with a tiny OVERRIDES and small CKPTs: a CPU smoke test
+read -r -a OVERRIDE_ARGS <<< "${OVERRIDES:-}"
 PY=${PY:-python}
 export PYTHONUNBUFFERED=1
 start=$(date +%s)
@@ -30,19 +33,33 @@ for pair in uno=uno unbalanced=unbalanced fsr=free_space_rendering dr=depth_rend
   [ -f "$OUT/pretrain/$method/checkpoint.pt" ] || cp "$file" "$OUT/pretrain/$method/checkpoint.pt"
 done
 # Render the synthetic logs once before the processes start (they share the cache).
-"$PY" -c 'from uno.train.finetune import load_finetune_config, cached_dataset
-cfg = load_finetune_config("medium", ["data.num_workers=16"])
-print(len(cached_dataset(None, cfg.data, cfg.run.seed)), "labelled windows cached", flush=True)'
-F=(--config medium --override data.num_workers=2 --minutes "$MINUTES")
-pids=()
-for stage in "finetune uno" "finetune uno_frozen" "finetune implicito" "finetune mp3" "ablation unbalanced" \
-             "ablation fsr" "ablation dr"; do
-  read -r -a words <<< "$stage"
-  log=$OUT/${words[0]}_${words[1]}.log
-  "$PY" -m uno.jobs.bev_results "${words[@]}" --out "$OUT" "${F[@]}" > "$log" 2>&1 & pids+=($!)
+"$PY" -c 'import sys
+from uno.train.finetune import load_finetune_config, cached_dataset
+cfg = load_finetune_config(sys.argv[1], sys.argv[2:] + ["data.num_workers=16"])
+print(len(cached_dataset(None, cfg.data, cfg.run.seed)), "labelled windows cached", flush=True)' "$FT_CONFIG" \
+  "${OVERRIDE_ARGS[@]}"
+# One job per fine-tuning run (method x budget) and per ablation run, JOBS at a time on the one GPU; a job
+# started later gets the time left of MINUTES.
+JOBS=${JOBS:-8}
+begin=$(date +%s)
+overrides=(--override data.num_workers=1)
+for o in "${OVERRIDE_ARGS[@]}"; do overrides+=(--override "$o"); done
+jobs_list=()
+for method in uno uno_frozen implicito mp3; do
+  for budget in 1 10 100 1000 all; do jobs_list+=("finetune $method --budgets $budget"); done
 done
+jobs_list+=("ablation unbalanced" "ablation fsr" "ablation dr")  # UnO's ablation run is uno_frozen at 100
 failed=0
-for pid in "${pids[@]}"; do wait "$pid" || failed=1; done
+for job in "${jobs_list[@]}"; do
+  while [ "$(jobs -rp | wc -l)" -ge "$JOBS" ]; do wait -n || failed=1; done
+  left=$(( MINUTES * 60 - ($(date +%s) - begin) ))
+  [ "$left" -gt 60 ] || { echo "no time left for: $job (run again to go on)"; continue; }
+  read -r -a words <<< "$job"
+  log=$OUT/$(echo "$job" | tr ' ' '_' | tr -d -- '-').log
+  "$PY" -m uno.jobs.bev_results "${words[@]}" --out "$OUT" --config "$FT_CONFIG" "${overrides[@]}" \
+    --minutes "$(awk "BEGIN {print $left / 60}")" > "$log" 2>&1 &
+done
+while [ "$(jobs -rp | wc -l)" -gt 0 ]; do wait -n || failed=1; done
 for log in "$OUT"/*.log; do echo "== $log"; tail -n 3 "$log"; done
 "$PY" -m uno.jobs.bev_results report --out "$OUT"
 echo "done in $(( $(date +%s) - start )) s on $(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null || echo cpu)"
