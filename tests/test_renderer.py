@@ -345,6 +345,9 @@ def test_oracle_depths_are_cached_per_window_and_rays(gen, tmp_path):
     queried.clear()
     again = baselines.OracleOccupancy(wall, cfg, block=7, cache_dir=tmp_path / "oracle")({"meta": {"index": 3}}, rays)
     assert queried == [] and torch.equal(again, first)
+    ulp = {**rays, "directions": torch.nextafter(rays["directions"], torch.full_like(rays["directions"], 2.0))}
+    oracle({"meta": {"index": 3}}, ulp)  # directions worked out on another device: the same rays
+    assert queried == [] and oracle.reused == 1
     fewer = {k: v[:20] for k, v in rays.items()}
     torch.testing.assert_close(oracle({"meta": {"index": 3}}, fewer), first[:20])
     assert queried and len(list((tmp_path / "oracle").glob("*.npy"))) == 2

@@ -119,10 +119,12 @@ class OracleOccupancy:
     hit are queried further (the answer is the same as querying all ``cfg.n_points``); ``workers`` threads
     march parts of the rays (the oracle is numpy, which releases the GIL).
 
-    With ``cache_dir``, a window's depths are saved there (``window_<index>_<key>.npy``, float32; the key
-    hashes the rays and the renderer's spacing and range) and read back whenever the same rays come again,
-    so the floor is marched once per split, on any machine (``uno eval --only oracle``); ``reused`` counts
-    the windows read back.
+    With ``cache_dir``, a window's depths are saved there (``window_<index>_<key>.npy``, float32) and read
+    back whenever the same rays come again, so the floor is marched once per split, on any machine (``uno
+    eval --only oracle``); ``reused`` counts the windows read back. The key hashes what is copied, not
+    computed, on the evaluation device (the rays' origins, times and sweeps, the window's returns) and the
+    renderer's spacing and range, so a CPU-marched floor is found again on a GPU, whose directions may
+    differ in the last bit.
     """
 
     def __init__(self, occupancy: Callable, cfg: RendererConfig, block: int = 64, workers: int = 0,
@@ -161,8 +163,11 @@ class OracleOccupancy:
         path = None
         if self.cache_dir is not None:
             key = hashlib.sha256(repr((self.cfg.n_points, self.cfg.step, self.cfg.max_depth)).encode())
-            for part in (o, u, t):
-                key.update(part.numpy().tobytes())
+            parts = [rays[k] for k in ("origins", "times", "sweep") if k in rays]
+            if "rays_point" in sample:
+                parts.append(torch.as_tensor(sample["rays_point"]))
+            for part in parts:
+                key.update(part.detach().cpu().contiguous().numpy().tobytes())
             path = self.cache_dir / f"window_{index}_{key.hexdigest()[:24]}.npy"
             depth = self._cached(path, o.shape[0])
             if depth is not None:
