@@ -345,12 +345,16 @@ def test_oracle_depths_are_cached_per_window_and_rays(gen, tmp_path):
     queried.clear()
     again = baselines.OracleOccupancy(wall, cfg, block=7, cache_dir=tmp_path / "oracle")({"meta": {"index": 3}}, rays)
     assert queried == [] and torch.equal(again, first)
-    ulp = {**rays, "directions": torch.nextafter(rays["directions"], torch.full_like(rays["directions"], 2.0))}
-    oracle({"meta": {"index": 3}}, ulp)  # directions worked out on another device: the same rays
+    ulp = {**rays, **{k: torch.nextafter(rays[k], torch.full_like(rays[k], 2.0)) for k in ("origins", "directions")}}
+    oracle({"meta": {"index": 3}}, ulp)  # geometry worked out by another numpy or device: the same rays
     assert queried == [] and oracle.reused == 1
+    baselines.OracleOccupancy(wall, cfg, cache_dir=tmp_path / "oracle", data_key="other data")(
+        {"meta": {"index": 3}}, rays)
+    assert queried  # another data config or split: marched again
+    queried.clear()
     fewer = {k: v[:20] for k, v in rays.items()}
     torch.testing.assert_close(oracle({"meta": {"index": 3}}, fewer), first[:20])
-    assert queried and len(list((tmp_path / "oracle").glob("*.npy"))) == 2
+    assert queried and len(list((tmp_path / "oracle").glob("*.npy"))) == 3  # the other data_key's too
     coarse = RendererConfig.preset("small", step=0.4)
     queried.clear()
     baselines.OracleOccupancy(wall, coarse, cache_dir=tmp_path / "oracle")({"meta": {"index": 3}}, rays)

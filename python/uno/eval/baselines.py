@@ -121,18 +121,19 @@ class OracleOccupancy:
 
     With ``cache_dir``, a window's depths are saved there (``window_<index>_<key>.npy``, float32) and read
     back whenever the same rays come again, so the floor is marched once per split, on any machine (``uno
-    eval --only oracle``); ``reused`` counts the windows read back. The key hashes what is copied, not
-    computed, on the evaluation device (the rays' origins, times and sweeps, the window's returns) and the
-    renderer's spacing and range, so a CPU-marched floor is found again on a GPU, whose directions may
-    differ in the last bit.
+    eval --only oracle``); ``reused`` counts the windows read back. The key hashes ``data_key`` (what names
+    the data: its config and split), the window, its rays' times and sweeps (plain arithmetic, the same bits
+    on any machine) and the renderer's spacing and range, but not the rays' geometry: that goes through
+    sin, cos and sqrt, whose last bit may differ between numpy builds and devices, so a floor marched on
+    the CPU is found again on a GPU machine.
     """
 
     def __init__(self, occupancy: Callable, cfg: RendererConfig, block: int = 64, workers: int = 0,
-                 cache_dir: Optional[os.PathLike] = None):
+                 cache_dir: Optional[os.PathLike] = None, data_key: str = ""):
         self.occupancy, self.cfg, self.block = occupancy, cfg, block
         self.workers = workers or min(16, os.cpu_count() or 1)
         self.cache_dir = Path(cache_dir) if cache_dir is not None else None
-        self.reused = 0
+        self.data_key, self.reused = data_key, 0
 
     def _march(self, index: int, o: torch.Tensor, u: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         depth = torch.full((o.shape[0],), self.cfg.max_depth, dtype=torch.float64)
@@ -162,11 +163,9 @@ class OracleOccupancy:
         o, u, t = (rays[k].detach().cpu().double().contiguous() for k in ("origins", "directions", "times"))
         path = None
         if self.cache_dir is not None:
-            key = hashlib.sha256(repr((self.cfg.n_points, self.cfg.step, self.cfg.max_depth)).encode())
-            parts = [rays[k] for k in ("origins", "times", "sweep") if k in rays]
-            if "rays_point" in sample:
-                parts.append(torch.as_tensor(sample["rays_point"]))
-            for part in parts:
+            key = hashlib.sha256(repr((self.cfg.n_points, self.cfg.step, self.cfg.max_depth, self.data_key,
+                                       index, o.shape[0])).encode())
+            for part in (rays[k] for k in ("times", "sweep") if k in rays):
                 key.update(part.detach().cpu().contiguous().numpy().tobytes())
             path = self.cache_dir / f"window_{index}_{key.hexdigest()[:24]}.npy"
             depth = self._cached(path, o.shape[0])

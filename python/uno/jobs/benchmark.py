@@ -175,6 +175,7 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
     horizons = tuple(horizons or EVAL_HORIZONS_S[cfg.data.dataset])
     train_set = build_dataset(cfg.data, cfg.run.seed)
     held_out, split = _held_out(cfg, eval_root, held_out_seed)
+    data_key = json.dumps([cfg.data.dataset, cfg.data.root, cfg.data.options, split], sort_keys=True, default=str)
     period = sweep_period_s(held_out)
     for name, data in (("held-out", held_out), ("training", train_set)):  # fail before any training
         if len(data) == 0:
@@ -196,7 +197,7 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
         trained = {name: train_world_model(name, cfg, out)[1] for name in train_only}
         print("trained: " + ", ".join(f"{k} -> {v}" for k, v in trained.items()))
         return {}
-    oracle = (baselines.OracleOccupancy(held_out.occupancy, rcfg, cache_dir=out / "oracle")
+    oracle = (baselines.OracleOccupancy(held_out.occupancy, rcfg, cache_dir=out / "oracle", data_key=data_key)
               if hasattr(held_out, "occupancy") else None)
     if only == "oracle":
         if oracle is None:
