@@ -39,6 +39,7 @@ def test_uno_eval_writes_paper_shaped_tables(checkpoint, tmp_path, capsys):
     assert doc["missing_baselines"] == [] and doc["split"].startswith("synthetic held-out logs (seeds 10000-10000)")
     assert "horizons 0.5, 1, 1.5, 2, 2.5, 3 s (6 per window, 6 frames)" in doc["split"]
     assert "quick option --windows 1" in doc["split"] and "every 400th ray (quick option" in doc["split"]
+    assert re.search(r"learned renderers: UnO step [01] of 1 \(stopped by max_steps\), Unbalanced UnO step", doc["split"])
     assert set(doc["renderer_fit"]) == {"UnO", "Unbalanced UnO", "Free-Space-Rendering"}
     assert all(f["chosen_step"] in (0, 1) for f in doc["renderer_fit"].values())
     assert set(doc["bootstrap"]["4d-occ"]["methods"]) == methods - {"UnO"}
@@ -90,15 +91,17 @@ def test_uno_eval_in_parts_reuses_the_oracle_and_the_renderers(checkpoint, tmp_p
     copy = tmp_path / "elsewhere" / "uno.pt"
     copy.parent.mkdir()
     copy.write_bytes(checkpoint.read_bytes())
-    main(["eval", "--checkpoint", str(copy), "--only", "renderers", *args])
+    main(["eval", "--checkpoint", str(copy), "--only", "renderers", "--renderer-minutes", "0", *args])
     out = capsys.readouterr().out
     assert "renderers of UnO in" in out and not (tmp_path / "eval" / "results.json").exists()
+    assert "stopped by deadline" in out  # --renderer-minutes 0: one step, then the deadline
     main(["eval", "--checkpoint", str(checkpoint), *args])
     out = capsys.readouterr().out
     assert f"renderer of UnO: reusing {tmp_path / 'eval' / 'renderer_uno.pt'}" in out
     assert f"oracle depths: 1 of 1 windows read from {tmp_path / 'eval' / 'oracle'}" in out
     doc = json.loads((tmp_path / "eval" / "results.json").read_text())
     assert doc["protocols"]["4d-occ"]["methods"]["Oracle occupancy"]["average"]["frames"] == 6
+    assert "learned renderers: UnO step" in doc["split"] and "(stopped by deadline)" in doc["split"]
 
 
 def test_uno_eval_only_names_a_part(checkpoint, tmp_path, capsys):

@@ -1,6 +1,7 @@
 """The learned rendering head, ray queries, chunked rendering and the ray objectives of the baselines."""
 
 import math
+import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -289,6 +290,16 @@ def test_renderer_that_cannot_improve_stops_after_patience(gen):
     fit = ray_training.fit_renderer(world, RenderHead(cfg), windows, "cpu", progress=False)
     assert fit["stopped"] == "patience" and fit["steps"] == 6 and fit["chosen_step"] == 0
     assert [s for s, _ in fit["val"]] == [0, 3, 6]
+
+
+def test_renderer_past_its_deadline_stops_with_its_best_weights(gen):
+    world = WallWorld()
+    windows = [wall_window(gen) for _ in range(3)]
+    cfg = RendererConfig.preset("small", n_points=64, width=16, conv_channels=(16, 8, 8), rays_per_sweep=4,
+                                eval_every=3, patience=2, max_steps=100)
+    fit = ray_training.fit_renderer(world, RenderHead(cfg), windows, "cpu", progress=False, deadline=time.time() - 1)
+    assert fit["stopped"] == "deadline" and fit["steps"] == 1  # one step, then the deadline is seen
+    assert [s for s, _ in fit["val"]] == [0, 1]
 
 
 def test_training_rays_are_drawn_per_horizon(gen):

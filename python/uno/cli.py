@@ -123,6 +123,8 @@ def _eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--renderer", choices=("paper", "small"), help="renderer preset (default: the model's)")
     p.add_argument("--renderer-steps", type=int, help="most renderer steps (default: the preset's; early "
                                                        "stopping on held-out training windows picks the step)")
+    p.add_argument("--renderer-minutes", type=float, help="stop the renderers' training after this many minutes "
+                                                          "with their best weights so far (named in the results)")
     p.add_argument("--windows", type=int, help="quick option: this many of the non-overlapping held-out "
                                                "windows (default: all of them)")
     p.add_argument("--ray-stride", type=int, default=1, help="quick option: score every n-th ray (default: all)")
@@ -162,7 +164,8 @@ def evaluate(args: argparse.Namespace) -> None:
                   modes=MODES if args.mode == "both" else (args.mode,), baseline_checkpoints=given,
                   train_baselines=args.train_baselines, train_only=[BASELINE_FLAGS[n] for n in args.train_only],
                   eval_root=args.eval_root,
-                  held_out_seed=args.held_out_seed, horizons=horizons, only=args.only)
+                  held_out_seed=args.held_out_seed, horizons=horizons, only=args.only,
+                  renderer_minutes=args.renderer_minutes)
 
 
 def _finetune_arguments(p: argparse.ArgumentParser) -> None:

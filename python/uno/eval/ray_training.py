@@ -7,6 +7,7 @@ with ``uno train`` (``loss.mode``, ``uno.train.ray_batch``).
 
 import copy
 import dataclasses
+import time
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -138,7 +139,7 @@ class _RendererFit:
 def fit_renderers(pairs: Dict[str, Tuple[torch.nn.Module, RenderHead]], dataset, device,
                   steps: Optional[int] = None, seed: int = 0, horizons: Optional[Sequence[float]] = None,
                   period_s: Optional[float] = None, split: Optional[Tuple[List[int], List[int]]] = None,
-                  workers: int = 0, progress: bool = True) -> Dict[str, Dict]:
+                  workers: int = 0, progress: bool = True, deadline: Optional[float] = None) -> Dict[str, Dict]:
     """Trains each {name: (world model, head)} head by L1 on ray depth with its model frozen, with early
     stopping, on the same windows and rays (each window is loaded once for all heads); keeps the best weights.
 
@@ -146,9 +147,10 @@ def fit_renderers(pairs: Dict[str, Tuple[torch.nn.Module, RenderHead]], dataset,
     window; every ``eval_every`` steps a head's L1 on fixed rays of the validation windows is measured, and
     its training stops after ``patience`` measurements without improvement, or at ``steps`` (default
     ``max_steps``). The heads share one ``RendererConfig``. ``split`` = (train, validation) indices (default
-    ``holdout_split``); ``workers`` processes load the training windows.
+    ``holdout_split``); ``workers`` processes load the training windows. Past ``deadline`` (``time.time()``)
+    the heads still training stop after their current step ("deadline"), keeping their best weights so far.
     Returns {name: {"losses": per-step training L1, "val": [[step, L1], ...], "chosen_step", "best_val",
-    "steps", "stopped": "patience" or "max_steps", "train_windows", "val_windows"}}.
+    "steps", "stopped": "patience", "max_steps" or "deadline", "train_windows", "val_windows"}}.
     """
     cfgs = {dataclasses.astuple(head.cfg) for _, head in pairs.values()}
     if len(cfgs) != 1:
@@ -165,6 +167,9 @@ def fit_renderers(pairs: Dict[str, Tuple[torch.nn.Module, RenderHead]], dataset,
         running = [f for f in fits.values() if f.stopped is None]
         for fit in running:
             fit.step(sample, rays, device)
+        if deadline is not None and time.time() > deadline:
+            for fit in fits.values():
+                fit.stopped = fit.stopped or "deadline"
         if all(f.stopped for f in fits.values()):
             break
     return {name: fit.finish(len(train), len(val)) for name, fit in fits.items()}

@@ -17,6 +17,7 @@ checkpoint's ``data.root`` stays the training windows the renderer learns from).
 import dataclasses
 import hashlib
 import json
+import time
 from pathlib import Path
 from typing import Dict, Optional, Sequence
 
@@ -90,14 +91,15 @@ def file_digest(path) -> str:
 
 
 def _renderers(models: Dict[str, tuple], rcfg: RendererConfig, cfg: TrainConfig, out: Path, device, train_set,
-               horizons, steps: Optional[int], progress: bool) -> Dict[str, tuple]:
+               horizons, steps: Optional[int], progress: bool, minutes: Optional[float] = None) -> Dict[str, tuple]:
     """The learned renderer of each {name: (world model, its checkpoint path)}: {name: (head, fit record)}.
 
     A head is read back from ``renderer_<name>.pt`` + ``.json`` in ``out`` when a previous run saved it for
     the same checkpoint (its bytes' digest: a copy elsewhere counts as the same), renderer config and step cap
     (so a run cut short, or run in parts on other machines, goes on with its renderers); the others are
-    trained together (``fit_renderers``: early stopping, each window
-    loaded once for all) and saved there."""
+    trained together (``fit_renderers``: early stopping, each window loaded once for all; with ``minutes``,
+    stopped with their best weights so far once that long has passed, "deadline" in their record) and saved
+    there."""
     config = json.loads(json.dumps(dataclasses.asdict(rcfg)))  # as a JSON record reads back (lists)
     done, pending = {}, {}
     for name, (model, source) in models.items():
@@ -119,7 +121,8 @@ def _renderers(models: Dict[str, tuple], rcfg: RendererConfig, cfg: TrainConfig,
             head.load_state_dict(RenderHead(rcfg).state_dict())
         fits = fit_renderers({n: (m, h) for n, (m, h, *_) in pending.items()}, train_set, device, steps=steps,
                              seed=cfg.run.seed, horizons=horizons, period_s=sweep_period_s(train_set),
-                             workers=cfg.data.num_workers, progress=progress)
+                             workers=cfg.data.num_workers, progress=progress,
+                             deadline=None if minutes is None else time.time() + 60 * minutes)
         for name, (model, head, weights, record, source) in pending.items():
             fit = {**{k: v for k, v in fits[name].items() if k != "losses"}, "renderer": config, "steps_cap": steps,
                    "world_model": source}
@@ -149,11 +152,13 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
                   modes: Sequence[str] = MODES, baseline_checkpoints: Optional[Dict[str, str]] = None,
                   train_baselines: bool = False, train_only: Sequence[str] = (), eval_root: Optional[str] = None,
                   held_out_seed: Optional[int] = None, horizons: Optional[Sequence[float]] = None,
-                  only: Optional[str] = None, progress: bool = True) -> Dict:
+                  only: Optional[str] = None, renderer_minutes: Optional[float] = None,
+                  progress: bool = True) -> Dict:
     """Runs the benchmark; returns {mode: {method: summary}} (see ``forecast.evaluate_forecasts``).
 
     ``renderer`` is a ``RendererConfig`` preset name, by default the checkpoint's model preset;
-    ``renderer_steps`` caps the renderer's steps (default: its ``max_steps``; early stopping picks the step).
+    ``renderer_steps`` caps the renderer's steps (default: its ``max_steps``; early stopping picks the step),
+    ``renderer_minutes`` their training time (a run that must end by then; the record says "deadline").
     ``horizons`` (s) default to the dataset's (``EVAL_HORIZONS_S``). ``train_only``: names of ``BASELINES``
     to train into ``out_dir``, then stop (a run in parts, one baseline per call). ``only`` (one of ``ONLY``)
     does one part into ``out_dir`` and stops: "oracle" marches the oracle floor of the split into
@@ -223,10 +228,13 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
     methods["RayTracing"] = baselines.RayTracing((*roi, uno.cfg.z_range), RAYTRACING_VOXEL, rcfg.max_depth)
     learned = {name: (model, str(checkpoint) if name == "UnO" else str(given.get(name) or trained[name]))
                for name, model in world_models.items() if name != "Depth-Rendering"}
-    heads = _renderers(learned, rcfg, cfg, out, device, train_set, horizons, renderer_steps, progress)
+    heads = _renderers(learned, rcfg, cfg, out, device, train_set, horizons, renderer_steps, progress,
+                       renderer_minutes)
     if only == "renderers":
         print(f"renderers of {', '.join(heads)} in {out}")
         return {}
+    split += "; learned renderers: " + ", ".join(f"{name} step {fit['chosen_step']} of {fit['steps']} (stopped "
+                                                 f"by {fit['stopped']})" for name, (_, fit) in heads.items())
     for name, model in world_models.items():
         if name == "Depth-Rendering":
             methods[name] = baselines.ExpectedDepthRendering(model, rcfg)
