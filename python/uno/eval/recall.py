@@ -322,7 +322,7 @@ def format_table(results: Dict) -> str:
     classes = sorted({c for m in methods.values() for c in m["classes"]},
                      key=lambda c: -next(iter(methods.values()))["classes"].get(c, {"positives": 0})["positives"])
     boot = results.get("bootstrap")
-    span = (lambda iv: "-" if iv is None else f"[{iv[0]:.3f}, {iv[1]:.3f}]")
+    span = (lambda iv: "-" if iv is None else "[{:.3f}, {:.3f}]".format(*(round(v, 3) + 0.0 for v in iv)))
     head = ["method", "threshold", "precision", "recall"] + (
         ["95% interval", f"difference to {boot['reference']} [95%]"] if boot else []) + classes
     rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
