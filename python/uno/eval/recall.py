@@ -362,7 +362,9 @@ def plot_per_class(results: Dict, path: Path) -> None:
         ax.bar(np.arange(len(classes)) + (k - (len(methods) - 1) / 2) * width, values, width, label=label)
     ax.set_xticks(np.arange(len(classes)))
     ax.set_xticklabels([f"{c}\n({first[c]['positives']} pts)" for c in classes], fontsize=8)
-    ax.set_ylim(0, 1)
+    top = max([v for m in methods.values() for v in (m["classes"][c]["recall"] for c in classes)
+               if not math.isnan(v)] + [0.0])
+    ax.set_ylim(0, min(1.0, max(0.05, 1.2 * top)))  # small recalls stay visible; the axis says the scale
     ax.set_ylabel(f"recall @ precision {results['config']['precision']}")
     ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
