@@ -67,6 +67,11 @@ class WindowConfig:
                              f"{self.interval_s}, {self.horizon_s}")
 
 
+def spread_indices(n: int, k: int) -> List[int]:
+    """k indices spread evenly over range(n) (all of them when k >= n), ascending."""
+    return sorted({round(i * (n - 1) / max(k - 1, 1)) for i in range(min(k, n))})
+
+
 def window_sweeps(timestamps_ns: np.ndarray, ref: int, cfg: WindowConfig
                   ) -> Optional[Tuple[List[int], List[int]]]:
     """Sweep indices (history newest first, future oldest first) of the window at sweep ``ref``,

@@ -81,7 +81,8 @@ class UnOReadouts:
 
     def __call__(self, sample: Dict, rays: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
         def readout(logits, inside):
-            return {"UnO": self.head.read_depth(logits, inside), **_thresholds(logits, inside, self.head.cfg, self.taus)}
+            return {"UnO": self.head.read_depth(logits, inside),
+                    **_thresholds(logits, inside, self.head.cfg, self.taus)}
 
         return read_along_rays(self.model, sample, rays, self.head.cfg, readout)
 

@@ -28,6 +28,8 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 import torch
 
+from .bootstrap import percentile_interval, window_resamples
+
 THRESHOLDS = torch.arange(101, dtype=torch.float64) / 100
 
 
@@ -140,22 +142,15 @@ def paired_bootstrap(per_window: Dict[str, Dict], reference: str, samples: int =
                              f"a paired bootstrap needs the same windows")
     if windows == 0:
         raise ValueError("argument 'per_window' holds no window")
-    picks = np.random.default_rng(seed).integers(0, windows, size=(samples, windows))
     values = {n: np.empty((samples, 2)) for n in hist}
-    for b, pick in enumerate(picks):
-        counts = np.bincount(pick, minlength=windows).astype(np.float64)
+    for b, counts in enumerate(window_resamples(windows, samples, seed)):
         for n in hist:
-            values[n][b] = _pooled(np.tensordot(counts, hist[n], axes=1).round().astype(np.int64),
-                                   np.tensordot(counts, sums[n], axes=1))
-
-    def interval(x):
-        x = x[np.isfinite(x)]
-        return [float(v) for v in np.percentile(x, [2.5, 97.5])] if len(x) else None
-
+            values[n][b] = _pooled(np.tensordot(counts, hist[n], axes=1), np.tensordot(counts, sums[n], axes=1))
     return {"samples": samples, "windows": windows, "reference": reference, "models": {
-        n: {"mAP": interval(v[:, 0]), "soft_iou": interval(v[:, 1]),
-            "mAP_difference": interval(v[:, 0] - values[reference][:, 0]),
-            "soft_iou_difference": interval(v[:, 1] - values[reference][:, 1])} for n, v in values.items()}}
+        n: {"mAP": percentile_interval(v[:, 0]), "soft_iou": percentile_interval(v[:, 1]),
+            "mAP_difference": percentile_interval(v[:, 0] - values[reference][:, 0]),
+            "soft_iou_difference": percentile_interval(v[:, 1] - values[reference][:, 1])}
+        for n, v in values.items()}}
 
 
 def _mean(values: List[Optional[float]]) -> Optional[float]:

@@ -18,6 +18,7 @@ import torch
 from tqdm import tqdm
 
 from uno.data.rays import future_rays, select_horizons
+from uno.data.windows import spread_indices, window_sweeps
 
 from .pointcloud_metrics import (METRICS, MODES, MetricAccumulator, depth_errors, frame_metrics_4docc,
                                  frame_metrics_evalkit, ray_errors_4docc)
@@ -44,8 +45,6 @@ MOVING_NUDGE_M = 0.05  # a return lies on a surface: test 5 cm behind it whether
 def non_overlapping_windows(dataset) -> Tuple[List[int], str]:
     """Indices of the windows of ``dataset`` (a ``WindowDataset``) whose time spans, first history sweep to
     last future sweep, do not overlap: greedily in time per log. Returns (indices, a phrase saying so)."""
-    from uno.data.windows import window_sweeps
-
     chosen, strides, last_end = [], [], {}
     for i, (li, ref) in enumerate(dataset.index):
         ts = dataset.logs[li].sweep_timestamps_ns
@@ -61,6 +60,18 @@ def non_overlapping_windows(dataset) -> Tuple[List[int], str]:
         return chosen, "every window whose span does not overlap another's (one per log)"
     stride = f"{min(strides)}" if min(strides) == max(strides) else f"{min(strides)}-{max(strides)}"
     return chosen, f"every window whose span does not overlap another's (one every {stride} sweeps per log)"
+
+
+def held_out_windows(dataset, windows: Optional[int] = None) -> Tuple[List[int], str]:
+    """``non_overlapping_windows`` of ``dataset``, or ``windows`` of them spread evenly (a quick option, which
+    the returned phrase names)."""
+    indices, how = non_overlapping_windows(dataset)
+    if windows is None:
+        return indices, how
+    if windows < 1:
+        raise ValueError(f"argument 'windows' must be >= 1, got {windows}")
+    picked = [indices[i] for i in spread_indices(len(indices), windows)]
+    return picked, f"{len(picked)} windows spread over the non-overlapping ones (quick option --windows {windows})"
 
 
 def breakdown_groups(rays: Dict[str, torch.Tensor], roi=None, moving: Optional[torch.Tensor] = None

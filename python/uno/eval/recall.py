@@ -40,6 +40,7 @@ import torch
 
 from uno_ext.raycast import UNKNOWN
 
+from .bootstrap import percentile_interval, window_resamples
 from .visibility import EvalGrid, available_bytes, check_memory, sweep_rays, visibility_codes
 
 NEGATIVE, NOT_EVALUATED = -1, -2  # point labels besides the class ids (>= 0) of positives
@@ -200,7 +201,7 @@ def score_histograms(scores, labels, num_classes: int) -> np.ndarray:
     rows = torch.where(labels >= 0, labels + 1, torch.zeros_like(labels))
     flat = rows[keep] * (len(SCORE_BINS) - 1) + bins[keep]
     counts = torch.bincount(flat, minlength=(num_classes + 1) * (len(SCORE_BINS) - 1))
-    return counts.cpu().numpy().astype(np.int64).reshape(num_classes + 1, -1)
+    return counts.cpu().numpy().reshape(num_classes + 1, -1)
 
 
 def binned_operating_point(hist: np.ndarray, precision: float) -> Tuple[float, np.ndarray]:
@@ -226,23 +227,16 @@ def bootstrap_recall(histograms: Dict[str, np.ndarray], class_names: Sequence[st
     [lo, hi]}}}}, 95% percentile intervals."""
     names = list(histograms)
     windows = next(iter(histograms.values())).shape[0]
-    rng = np.random.default_rng(seed)
-    picks = rng.integers(0, windows, size=(samples, windows))
     recall = {n: np.empty(samples) for n in names}
     per_class = {n: np.empty((samples, len(class_names))) for n in names}
-    for b, pick in enumerate(picks):
-        counts = np.bincount(pick, minlength=windows)
+    for b, counts in enumerate(window_resamples(windows, samples, seed)):
         for n in names:
             recall[n][b], per_class[n][b] = binned_operating_point(
                 np.tensordot(counts, histograms[n], axes=1), precision)
-
-    def interval(x):
-        x = x[np.isfinite(x)]
-        return [float(v) for v in np.percentile(x, [2.5, 97.5])] if len(x) else None
-
     return {"samples": samples, "windows": windows, "reference": names[0], "methods": {
-        n: {"recall": interval(recall[n]), "difference": interval(recall[n] - recall[names[0]]),
-            "classes": {c: interval(per_class[n][:, i]) for i, c in enumerate(class_names)}}
+        n: {"recall": percentile_interval(recall[n]),
+            "difference": percentile_interval(recall[n] - recall[names[0]]),
+            "classes": {c: percentile_interval(per_class[n][:, i]) for i, c in enumerate(class_names)}}
         for n in names}}
 
 
@@ -339,8 +333,8 @@ def format_table(results: Dict) -> str:
             cells.append("-" if math.isnan(r) else f"{r:.3f}")
         rows.append("| " + " | ".join(cells) + " |")
     first = next(iter(methods.values()))["classes"]
-    rows.append("| positive points | | | | " + ("| | " if boot else "") + " | ".join(str(first[c]["positives"]) if c in first else "0"
-                                                     for c in classes) + " |")
+    counts = " | ".join(str(first[c]["positives"]) if c in first else "0" for c in classes)
+    rows.append("| positive points | | | | " + ("| | " if boot else "") + counts + " |")
     return "\n".join(rows)
 
 

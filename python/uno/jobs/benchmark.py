@@ -28,8 +28,7 @@ from uno.data.rays import horizon_rays, sweep_period_s
 from uno.data.windows import EVAL_HORIZONS_S
 from uno.eval import baselines
 from uno.eval.av2_challenge import ChallengeFrame
-from uno.eval.forecast import (evaluate_forecasts, frame_rays, non_overlapping_windows, paired_bootstrap,
-                               write_results)
+from uno.eval.forecast import evaluate_forecasts, frame_rays, held_out_windows, paired_bootstrap, write_results
 from uno.eval.pointcloud_metrics import MODES
 from uno.eval.ray_training import fit_renderers
 from uno.model.renderer import RendererConfig, RenderHead
@@ -187,11 +186,7 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
             raise ValueError(f"the {name} data has no complete window")
         horizon_rays(data[0], "cpu", horizons, period, f"{name} window 0")
 
-    indices, how = non_overlapping_windows(held_out)
-    if windows is not None:
-        count = min(windows, len(indices))
-        indices = sorted({indices[round(i * (len(indices) - 1) / max(1, count - 1))] for i in range(count)})
-        how = f"{len(indices)} windows spread over the non-overlapping ones (quick option --windows {windows})"
+    indices, how = held_out_windows(held_out, windows)
     rays = "every ray" if ray_stride == 1 else f"every {ray_stride}th ray (quick option --ray-stride)"
     split += (f"; {how}: {len(indices)} of {len(held_out)} windows; {rays} of each horizon's sweep; horizons "
               f"{', '.join(f'{h:g}' for h in horizons)} s ({len(horizons)} per window, "

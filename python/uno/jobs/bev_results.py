@@ -160,8 +160,8 @@ def report(out: Path) -> Dict:
     (out / "bev_results.json").write_text(json.dumps(result, indent=2))
     lines = ["# BEV semantic occupancy (synthetic held-out logs)", "",
              "## mAP / Soft-IoU against labelled frames (Fig. 3 shape)", "",
-             "| method | labelled frames | mAP | mAP - UnO's [95%] | Soft-IoU | best step | steps run | early-stopped | "
-             "train s | device | grid |",
+             "| method | labelled frames | mAP | mAP - UnO's [95%] | Soft-IoU | best step | steps run | "
+             "early-stopped | train s | device | grid |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for label, rs in rows.items():
         for r in rs:

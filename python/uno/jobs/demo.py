@@ -15,6 +15,7 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
+from uno.data.windows import spread_indices
 from uno.eval.baselines import RayTracing
 from uno.eval.occupancy import OccupancyEvalConfig, evaluate, format_results
 from uno.eval.pointcloud_metrics import depth_errors
@@ -66,7 +67,7 @@ def run_demo(out_dir, steps: Optional[int] = None, overrides: Sequence[str] = ()
 
     print("[3/5] occupancy on held-out synthetic logs against the exact oracle", flush=True)
     held_out = build_dataset(cfg.data, cfg.run.seed + HELD_OUT_SEED_OFFSET)
-    indices = _spread(len(held_out), HELD_OUT_WINDOWS)
+    indices = spread_indices(len(held_out), HELD_OUT_WINDOWS)
     eval_cfg = OccupancyEvalConfig()
     scores = {}
     for name, forecaster in models.items():
@@ -166,8 +167,3 @@ def _verdict(model: dict, persistence: dict, times) -> str:
     per_time = ", ".join(f"t={t:g}s {model['ap_at'][t]:.3f} vs {persistence['ap_at'][t]:.3f}" for t in times)
     return (f"on moving objects the model {'beats' if wins else 'does NOT beat'} persistence: forecast AP "
             f"{model['ap_forecast']:.3f} vs {persistence['ap_forecast']:.3f} ({per_time})")
-
-
-def _spread(n: int, k: int) -> list:
-    """k window indices spread over the dataset (consecutive windows overlap)."""
-    return sorted({round(i * (n - 1) / max(k - 1, 1)) for i in range(min(k, n))})

@@ -24,7 +24,8 @@ import torch
 from uno.data.bev_labels import bev_labels
 from uno.eval.bev_metrics import BevMetrics, fmt
 from uno.train.distributed import pick_device
-from uno.train.finetune import LabelledWindows, cached_dataset, check_region, class_list, load_bev_model, spread
+from uno.data.windows import spread_indices
+from uno.train.finetune import LabelledWindows, cached_dataset, check_region, class_list, load_bev_model
 
 HELD_OUT_SEED_OFFSET = 10_000  # as ``uno demo`` and ``uno eval``
 
@@ -157,7 +158,7 @@ def run_eval_bev(checkpoint, out_dir=None, grid: Optional[str] = None, windows: 
     if windows is not None:
         if windows < 1:
             raise ValueError(f"argument 'windows' must be >= 1, got {windows}")
-        indices = [indices[i] for i in spread(len(indices), windows)]
+        indices = [indices[i] for i in spread_indices(len(indices), windows)]
     split += f", {len(indices)} of {len(dataset)} windows (every {window_stride}th" + \
         (f", {windows} spread evenly)" if windows else ")")
     print(f"evaluating {checkpoint} on {split}; {g.describe()}", flush=True)

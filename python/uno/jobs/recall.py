@@ -10,7 +10,7 @@ from typing import Dict, Optional, Sequence
 
 import torch
 
-from uno.eval.forecast import non_overlapping_windows
+from uno.eval.forecast import held_out_windows
 from uno.eval.occupancy import model_predictor
 from uno.eval.recall import RecallConfig, evaluate_recall, write_results
 from uno.train.build import build_dataset, load_model
@@ -61,8 +61,8 @@ def run_recall(checkpoints: Dict[str, str], out_dir, cfg: RecallConfig = RecallC
 
     The windows are those of the first checkpoint's data config (every checkpoint must have been
     trained on the same dataset and history), held-out logs for the synthetic world: every window whose
-    span does not overlap another's (``non_overlapping_windows``), or ``windows`` of them spread evenly (a
-    quick option, named in the split).
+    span does not overlap another's, or ``windows`` of them spread evenly (``held_out_windows``; a quick
+    option, named in the split).
     """
     if not checkpoints:
         raise ValueError("argument 'checkpoints' is empty: name at least one NAME=PATH")
@@ -74,13 +74,7 @@ def run_recall(checkpoints: Dict[str, str], out_dir, cfg: RecallConfig = RecallC
                              f"interval_s), the first on {_history(first)}: evaluate them separately")
     dev = pick_device(device)
     dataset, split = eval_dataset(first, eval_root, max(cfg.times))
-    indices, how = non_overlapping_windows(dataset)
-    if windows is not None:
-        if windows < 1:
-            raise ValueError(f"argument 'windows' must be >= 1, got {windows}")
-        picked = min(windows, len(indices))
-        indices = sorted({indices[round(i * (len(indices) - 1) / max(1, picked - 1))] for i in range(picked)})
-        how = f"{len(indices)} windows spread over the non-overlapping ones (quick option --windows {windows})"
+    indices, how = held_out_windows(dataset, windows)
     split += f"; {how}: {len(indices)} of {len(dataset)} windows"
     print(f"geometric occupancy eval on {split}: {', '.join(checkpoints)}", flush=True)
     models = {name: load_model(path, dev) for name, path in checkpoints.items()}

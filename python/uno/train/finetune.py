@@ -33,7 +33,7 @@ import yaml
 
 from uno.data.bev_labels import DEFAULT_CLASSES, annotation_tracks, bev_labels, resolve_classes, \
     synthetic_tracks
-from uno.data.windows import history_points, window_sweeps
+from uno.data.windows import history_points, spread_indices, window_sweeps
 from uno.model import ModelConfig
 from uno.model.weights import load_weights, read_header, resolve
 
@@ -185,11 +185,6 @@ def budget_indices(available: int, budget: int, seed: int) -> List[int]:
     return [int(i) for i in order[:budget or available]]
 
 
-def spread(n: int, k: int) -> List[int]:
-    """k indices spread evenly over range(n)."""
-    return sorted({round(i * (n - 1) / max(k - 1, 1)) for i in range(min(k, n))})
-
-
 def draw_queries(n: int, region: float, horizon: float, gen: torch.Generator) -> torch.Tensor:
     """[n, 3] (x, y, t): uniform in the square [-region, region]^2 and in [0, horizon] s."""
     u = torch.rand(n, 3, generator=gen, dtype=torch.float32)
@@ -290,7 +285,7 @@ def validation_samples(dataset: LabelledWindows, windows: int, queries: int, bev
                        seed: int) -> List[Dict]:
     """Fixed validation windows: history points, ``queries`` seeded queries and their labels each."""
     out = []
-    for j in spread(len(dataset), windows):
+    for j in spread_indices(len(dataset), windows):
         s = dataset[j]
         q = draw_queries(queries, bev.region, bev.horizon, torch.Generator().manual_seed(seed + j))
         out.append({"points": s["points"], "queries": q, "labels": bev_labels(s["bev_tracks"], q, classes)})
