@@ -4,6 +4,7 @@ import re
 
 import pytest
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 import uno_ext
 from uno.model import ModelConfig, UnO, parameter_counts
@@ -89,6 +90,37 @@ def test_config_accepts_yaml_lists():
     cfg = ModelConfig.preset("small", x_range=[-16, 24], point_mlp_widths=[8, 16])
     assert cfg.x_range == (-16.0, 24.0) and cfg.point_mlp_widths == (8, 16)
     assert cfg == ModelConfig.preset("small", point_mlp_widths=(8, 16))
+
+
+class HostDataOps(TorchDispatchMode):
+    """Records the ops that build a tensor from host data (``torch.tensor(...)``: a host-to-device copy on a
+    GPU) or read a device value back (``.item()``, data-dependent shapes): what CUDA graphs cannot capture."""
+
+    HOST = ("lift_fresh", "_local_scalar_dense", "nonzero", "masked_select", "_unique2", "unique_dim")
+
+    def __init__(self):
+        super().__init__()
+        self.seen = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func.overloadpacket.__name__ in self.HOST:
+            self.seen.append(str(func))
+        return func(*args, **(kwargs or {}))
+
+
+@pytest.mark.parametrize("preset", ["small", "medium"])
+def test_encode_and_decode_take_no_host_data(preset):
+    """A BEV forecast (encode + decode) in inference mode must be capturable by CUDA graphs: the decoder's
+    ROI origin once came from torch.tensor([...]) on every call (a host copy that stopped the capture)."""
+    gen = torch.Generator().manual_seed(3)
+    cfg = ModelConfig.preset(preset)
+    model = UnO(cfg).eval()
+    points, points_batch, queries = random_inputs(cfg, 1, 2000, 300, gen)
+    with torch.inference_mode(), HostDataOps() as probe:
+        z = model.encode(points, points_batch, 1)
+        assert probe.seen == [], f"encode: {probe.seen}"
+        model.decode(z, queries)
+        assert probe.seen == [], f"decode: {probe.seen}"
 
 
 def test_normalise_maps_roi_to_unit_box():

@@ -52,9 +52,10 @@ class ImplicitDecoder(nn.Module):
 
     def locate(self, queries: torch.Tensor) -> torch.Tensor:
         """Queries [B, Q, 4] in metres -> their (x, y) in pixel units of Z [B, Q, 2] (column, row)."""
-        lower = torch.tensor([self.cfg.x_range[0], self.cfg.y_range[0]], device=queries.device,
-                             dtype=queries.dtype)
-        return (queries[..., :2] - lower) / self.cfg.z_cell
+        # Python scalars, not a tensor made on the host: no host-to-device copy (CUDA-graph capturable).
+        column = queries[..., 0] - self.cfg.x_range[0]
+        row = queries[..., 1] - self.cfg.y_range[0]
+        return torch.stack((column, row), dim=-1) / self.cfg.z_cell
 
     def forward(self, z: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
         loc = self.locate(queries)
