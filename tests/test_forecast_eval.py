@@ -81,7 +81,7 @@ def test_uno_eval_mode_picks_one_protocol(checkpoint, tmp_path, capsys):
 
 def test_uno_eval_in_parts_reuses_the_oracle_and_the_renderers(checkpoint, tmp_path, capsys):
     """--only oracle, then --only renderers (from a copy of the checkpoint elsewhere), then the full run:
-    the last marches no oracle window and trains no renderer."""
+    the last marches no oracle window and trains no renderer; a run after it scores no window again."""
     args = ["--out", str(tmp_path / "eval"), "--renderer-steps", "1", "--ray-stride", "400", *TINY]
     main(["eval", "--checkpoint", str(checkpoint), "--only", "oracle", *args])
     out = capsys.readouterr().out
@@ -102,6 +102,13 @@ def test_uno_eval_in_parts_reuses_the_oracle_and_the_renderers(checkpoint, tmp_p
     doc = json.loads((tmp_path / "eval" / "results.json").read_text())
     assert doc["protocols"]["4d-occ"]["methods"]["Oracle occupancy"]["average"]["frames"] == 6
     assert "learned renderers: UnO step" in doc["split"] and "(stopped by deadline)" in doc["split"]
+    assert doc["windows_reused"] == 0
+    main(["eval", "--checkpoint", str(checkpoint), *args])  # again: every window read back, same tables
+    out = capsys.readouterr().out
+    assert f"scored windows: 1 of 1 read from {tmp_path / 'eval' / 'windows'}" in out
+    again = json.loads((tmp_path / "eval" / "results.json").read_text())
+    assert again["windows_reused"] == 1
+    assert again["protocols"] == doc["protocols"] and again["bootstrap"] == doc["bootstrap"]
 
 
 def test_uno_eval_only_names_a_part(checkpoint, tmp_path, capsys):
@@ -229,6 +236,70 @@ def test_breakdown_by_range_region_and_motion(gen):
     assert l1 == pytest.approx({"0-20 m": 1.0, "20-40 m": 2.0, "40-70 m": 3.0, ">70 m": 4.0, "inside region": 1.5,
                                 "outside region": 3.5, "static": 8 / 3, "moving": 2.0})
     assert all(b["average"]["frames"] == 2 for b in res.values())
+
+
+def test_window_store_gives_back_finished_windows_and_the_same_results(gen, tmp_path):
+    """A run stopped after its first window goes on from there: the second run scores only window 1 and its
+    results equal one uninterrupted run's, bit for bit (per horizon, breakdowns, per window)."""
+    samples = [ray_sample(gen, 80, sweeps=2, dt=0.6, origins=torch.rand(80, 3, generator=gen) * 30, index=i)
+               for i in range(2)]
+    calls = []
+
+    def noisy(s, r):
+        calls.append(s["meta"]["index"])
+        return (r["depth"] * (1 + 0.3 * torch.sin(torch.arange(r["depth"].shape[0])))).clamp(min=0)
+
+    whole = evaluate({"noisy": noisy}, samples, roi=((0.0, 15.0), (0.0, 15.0)))
+
+    def stop_after_first(s, r):
+        if s["meta"]["index"] == 1:
+            raise KeyboardInterrupt
+        return noisy(s, r)
+
+    store = forecast.WindowStore(tmp_path / "windows", ["the same setup"])
+    with pytest.raises(KeyboardInterrupt):
+        evaluate({"noisy": stop_after_first}, samples, roi=((0.0, 15.0), (0.0, 15.0)), store=store)
+    assert len(list((tmp_path / "windows").glob("window_0_*.json"))) == 1
+    assert not list((tmp_path / "windows").glob("*.partial"))
+    calls.clear()
+    store = forecast.WindowStore(tmp_path / "windows", ["the same setup"])
+    resumed = evaluate({"noisy": noisy}, samples, roi=((0.0, 15.0), (0.0, 15.0)), store=store)
+    assert calls == [1] and store.reused == 1
+    assert resumed == whole
+
+
+def test_window_store_scores_again_under_another_key_or_a_corrupt_file(gen, tmp_path):
+    sample = ray_sample(gen, 40, sweeps=2, dt=0.6)
+    calls = []
+
+    def method(s, r):
+        calls.append(1)
+        return r["depth"] + 1.0
+
+    evaluate({"m": method}, [sample], store=forecast.WindowStore(tmp_path, ["weights A"]))
+    other = forecast.WindowStore(tmp_path, ["weights B"])
+    evaluate({"m": method}, [sample], store=other)
+    assert len(calls) == 2 and other.reused == 0
+    for path in tmp_path.glob("window_0_*.json"):
+        path.write_text(path.read_text()[:20])  # truncated
+    again = forecast.WindowStore(tmp_path, ["weights A"])
+    res = evaluate({"m": method}, [sample], store=again)
+    assert len(calls) == 3 and again.reused == 0
+    assert res["evalkit"]["m"]["average"]["L1"] == pytest.approx(1.0, abs=1e-5)
+
+
+def test_module_digest_names_the_weights_not_the_object():
+    from uno.jobs.benchmark import module_digest
+    torch.manual_seed(0)
+    a = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4))
+    b = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4))
+    b.load_state_dict(a.state_dict())
+    assert module_digest(a) == module_digest(b)
+    with torch.no_grad():
+        b[0].weight[1, 2] = torch.nextafter(b[0].weight[1, 2], torch.tensor(2.0))  # one bit
+    assert module_digest(a) != module_digest(b)
+    float32 = module_digest(a)
+    assert module_digest(a.to(torch.bfloat16)) != float32  # the same values in another dtype
 
 
 def test_non_overlapping_windows_share_no_sweep():

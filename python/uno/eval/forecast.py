@@ -8,8 +8,10 @@ Horizons are times (``uno.data.windows.EVAL_HORIZONS_S``): for each, the future 
 first return is nearest that time is scored, and it must lie within half a sweep period of it.
 """
 
+import hashlib
 import json
 import math
+import os
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 
@@ -125,10 +127,86 @@ def frame_rays(sample: Dict, device, horizons: Sequence[float], period_s: float,
     return {k: v[keep] for k, v in rays.items()}, chosen
 
 
+class WindowStore:
+    """Each window's scored frames, saved as the window finishes (``window_<index>_<key>.json``, written whole
+    then renamed), so a long evaluation that stops (a device call's time limit) goes on from there; a later
+    run with the same ``key`` reads them back instead of scoring again. ``key`` (JSON-able) must name
+    everything a frame's metrics depend on: the data and split, the rays, horizons and protocols, each
+    method's weights and the device type. A missing, unreadable or foreign file is scored again; ``reused``
+    counts the windows read back."""
+
+    def __init__(self, directory: os.PathLike, key):
+        self.directory = Path(directory)
+        self.key = json.dumps(key, sort_keys=True, default=str)
+        self.tag = hashlib.sha256(self.key.encode()).hexdigest()[:24]
+        self.reused = 0
+
+    def _path(self, index: int) -> Path:
+        return self.directory / f"window_{index}_{self.tag}.json"
+
+    def load(self, index: int) -> Optional[Dict]:
+        try:
+            record = json.loads(self._path(index).read_text())
+        except (OSError, ValueError):
+            return None
+        if not isinstance(record, dict) or record.get("key") != self.key:
+            return None
+        self.reused += 1
+        return record["frames"]
+
+    def save(self, index: int, frames: Dict) -> None:
+        self.directory.mkdir(parents=True, exist_ok=True)
+        path = self._path(index)
+        partial = path.with_suffix(".partial")
+        partial.write_text(json.dumps({"key": self.key, "frames": frames}))
+        os.replace(partial, path)
+
+
+def score_window(methods: Dict[str, DepthMethod], sample: Dict, index: int, device, horizons: Sequence[float],
+                 period_s: float, modes: Sequence[str], ray_stride: int = 1, roi=None, moving_fn=None,
+                 ray_frame=None) -> Dict[str, Dict[str, List]]:
+    """One window's frames, in scoring order: {mode: {row: [[horizon label, group, {metric: value} or None],
+    ...]}} (groups: "all", then ``breakdown_groups``; None: no scored ray). Arguments as
+    ``evaluate_forecasts``'s."""
+    rays, chosen = frame_rays(sample, device, horizons, period_s, ray_stride, f"window {index}")
+    scored = rays
+    if ray_frame is not None:
+        rays, transform = ray_frame(index, rays)
+        rot, shift = transform[:3, :3].to(rays["origins"]), transform[:3, 3].to(rays["origins"])
+        scored = {**rays, "origins": rays["origins"] @ rot.T + shift, "directions": rays["directions"] @ rot.T}
+    moving = None
+    if moving_fn is not None:
+        behind = rays["origins"] + rays["directions"] * (rays["depth"] + MOVING_NUDGE_M)[:, None]
+        moving = moving_fn(sample, behind, rays["times"]).to(device)
+    groups = {"all": torch.ones_like(rays["depth"], dtype=torch.bool), **breakdown_groups(rays, roi, moving)}
+    frames: Dict[str, Dict[str, List]] = {mode: {} for mode in modes}
+    for name, method in methods.items():
+        out = method(sample, rays)
+        for row, depth in (out.items() if isinstance(out, dict) else [(name, out)]):
+            if depth.shape != rays["depth"].shape or not torch.isfinite(depth).all():
+                raise ValueError(f"method {row!r} returned depths of shape {tuple(depth.shape)} (finite?) "
+                                 f"for {rays['depth'].shape[0]} rays of window {index}")
+            depth = depth.to(rays["depth"].dtype)
+            distances = {}  # {horizon: NFCD and CD}: the same clouds in both protocols, computed once
+            for mode in modes:
+                entries = frames[mode].setdefault(row, [])
+                for label, sweep in chosen.items():
+                    in_sweep = rays["sweep"] == sweep
+                    for group, mask in groups.items():
+                        whole = group == "all"
+                        metrics = _frame(mode, scored, in_sweep & mask, depth, clouds=whole,
+                                         distances=distances.get(label) if whole else None)
+                        if whole and metrics is not None:
+                            distances.setdefault(label, {k: metrics[k] for k in ("NFCD", "CD")})
+                        entries.append([label, group, None if metrics is None
+                                        else {k: float(v) for k, v in metrics.items()}])
+    return frames
+
+
 def evaluate_forecasts(methods: Dict[str, DepthMethod], dataset, indices: Sequence[int], device,
                        horizons: Sequence[float], period_s: float, modes: Sequence[str] = MODES,
                        ray_stride: int = 1, roi=None, moving_fn=None, ray_frame=None,
-                       progress: bool = True) -> Dict[str, Dict[str, Dict]]:
+                       progress: bool = True, store: Optional[WindowStore] = None) -> Dict[str, Dict[str, Dict]]:
     """Scores each method on windows ``indices`` of ``dataset`` at each horizon (s) in each protocol.
 
     Per window and horizon, the future sweep nearest the horizon (``select_horizons``, within ``period_s``
@@ -139,6 +217,7 @@ def evaluate_forecasts(methods: Dict[str, DepthMethod], dataset, indices: Sequen
     region; ``moving_fn(sample, points [R, 3], times [R]) -> bool [R]`` when the data knows motion).
     ``ray_frame(index, rays) -> (rays, transform [4, 4])`` replaces the rays methods predict on and gives
     the frame they are scored in (``av2_challenge.ChallengeFrame``: the challenge's frame on AV2).
+    ``store`` (a ``WindowStore``) keeps each finished window's frames and gives back those of an earlier run.
     Returns {mode: {method: MetricAccumulator.summary() + {"breakdown": {group: summary}, "per_window":
     [{metric: mean over the window's scored frames} or None, one per index]}}}.
     """
@@ -152,44 +231,24 @@ def evaluate_forecasts(methods: Dict[str, DepthMethod], dataset, indices: Sequen
     acc: Dict[str, Dict[str, Dict[str, MetricAccumulator]]] = {mode: {} for mode in modes}
     per_window: Dict[str, Dict[str, List]] = {mode: {} for mode in modes}
     for index in tqdm(indices, desc="eval windows", unit="window", disable=not progress):
-        sample = dataset[index]
-        rays, chosen = frame_rays(sample, device, horizons, period_s, ray_stride, f"window {index}")
-        scored = rays
-        if ray_frame is not None:
-            rays, transform = ray_frame(index, rays)
-            rot, shift = transform[:3, :3].to(rays["origins"]), transform[:3, 3].to(rays["origins"])
-            scored = {**rays, "origins": rays["origins"] @ rot.T + shift, "directions": rays["directions"] @ rot.T}
-        moving = None
-        if moving_fn is not None:
-            behind = rays["origins"] + rays["directions"] * (rays["depth"] + MOVING_NUDGE_M)[:, None]
-            moving = moving_fn(sample, behind, rays["times"]).to(device)
-        groups = {"all": torch.ones_like(rays["depth"], dtype=torch.bool),
-                  **breakdown_groups(rays, roi, moving)}
-        for name, method in methods.items():
-            out = method(sample, rays)
-            for row, depth in (out.items() if isinstance(out, dict) else [(name, out)]):
-                if depth.shape != rays["depth"].shape or not torch.isfinite(depth).all():
-                    raise ValueError(f"method {row!r} returned depths of shape {tuple(depth.shape)} (finite?) "
-                                     f"for {rays['depth'].shape[0]} rays of window {index}")
-                depth = depth.to(rays["depth"].dtype)
-                distances = {}  # {horizon: NFCD and CD}: the same clouds in both protocols, computed once
-                for mode in modes:
-                    row_acc, window = acc[mode].setdefault(row, {}), MetricAccumulator()
-                    for label, sweep in chosen.items():
-                        in_sweep = rays["sweep"] == sweep
-                        for group, mask in groups.items():
-                            whole = group == "all"
-                            metrics = _frame(mode, scored, in_sweep & mask, depth, clouds=whole,
-                                             distances=distances.get(label) if whole else None)
-                            if whole and metrics is not None:
-                                distances.setdefault(label, {k: metrics[k] for k in ("NFCD", "CD")})
-                            row_acc.setdefault(group, MetricAccumulator(METRICS if whole else BREAKDOWN_METRICS)
-                                               ).add(label, metrics)
-                            if group == "all":
-                                window.add(label, metrics)
-                    mean = window.summary()["average"]
-                    per_window[mode].setdefault(row, []).append(
-                        {k: mean[k] for k in METRICS} if mean["frames"] else None)
+        frames = store.load(index) if store is not None else None
+        if frames is None:
+            frames = score_window(methods, dataset[index], index, device, horizons, period_s, modes, ray_stride,
+                                  roi, moving_fn, ray_frame)
+            if store is not None:
+                store.save(index, frames)
+        for mode in modes:
+            for row, entries in frames[mode].items():
+                row_acc, window = acc[mode].setdefault(row, {}), MetricAccumulator()
+                for label, group, metrics in entries:
+                    whole = group == "all"
+                    row_acc.setdefault(group, MetricAccumulator(METRICS if whole else BREAKDOWN_METRICS)
+                                       ).add(label, metrics)
+                    if whole:
+                        window.add(label, metrics)
+                mean = window.summary()["average"]
+                per_window[mode].setdefault(row, []).append(
+                    {k: mean[k] for k in METRICS} if mean["frames"] else None)
     return {mode: {row: {**groups["all"].summary(),
                          "breakdown": {g: a.summary() for g, a in groups.items() if g != "all"},
                          "per_window": per_window[mode][row]}

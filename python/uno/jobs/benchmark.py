@@ -28,7 +28,8 @@ from uno.data.rays import horizon_rays, sweep_period_s
 from uno.data.windows import EVAL_HORIZONS_S
 from uno.eval import baselines
 from uno.eval.av2_challenge import ChallengeFrame
-from uno.eval.forecast import evaluate_forecasts, frame_rays, held_out_windows, paired_bootstrap, write_results
+from uno.eval.forecast import (WindowStore, evaluate_forecasts, frame_rays, held_out_windows, paired_bootstrap,
+                               write_results)
 from uno.eval.pointcloud_metrics import MODES
 from uno.eval.ray_training import fit_renderers
 from uno.model.renderer import RendererConfig, RenderHead
@@ -86,6 +87,17 @@ def file_digest(path) -> str:
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             digest.update(block)
+    return f"sha256:{digest.hexdigest()}"
+
+
+def module_digest(module: torch.nn.Module) -> str:
+    """"sha256:<hex>" of a module's parameters and buffers (names, dtypes, shapes, bytes): the identity of
+    the weights a method scores with, wherever they were loaded from."""
+    digest = hashlib.sha256()
+    for name, tensor in module.state_dict().items():
+        t = tensor.detach().cpu().contiguous()
+        digest.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
+        digest.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
     return f"sha256:{digest.hexdigest()}"
 
 
@@ -243,16 +255,25 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
         def moving(sample, points, times):
             return held_out.moving_mask(sample["meta"]["index"], torch.cat([points, times[:, None]], 1))
 
+    weights = {name: module_digest(model) for name, model in world_models.items()}
+    weights.update({f"{name} renderer": module_digest(head) for name, (head, _) in heads.items()})
+    store = WindowStore(out / "windows", [data_key, ray_stride, horizons, list(modes), dataclasses.asdict(rcfg),
+                                          THRESHOLDS, RAYTRACING_VOXEL, list(methods), weights, device.type])
     results = evaluate_forecasts(methods, held_out, indices, device, horizons, period, modes=modes,
                                  ray_stride=ray_stride, roi=roi, moving_fn=moving, progress=progress,
-                                 ray_frame=ChallengeFrame(held_out) if cfg.data.dataset == "av2" else None)
+                                 ray_frame=ChallengeFrame(held_out) if cfg.data.dataset == "av2" else None,
+                                 store=store)
+    if store.reused:
+        print(f"scored windows: {store.reused} of {len(indices)} read from {store.directory} (an earlier run "
+              f"with the same data, rays, methods, weights and device type)", flush=True)
     if oracle is not None:
         print(f"oracle depths: {oracle.reused} of {len(indices)} windows read from {out / 'oracle'}", flush=True)
     missing = [n for n in BASELINES if n not in world_models]
     md = write_results(out, results, split, bootstrap=paired_bootstrap(results, seed=cfg.run.seed), extra={
         "checkpoint": str(checkpoint), "renderer": dataclasses.asdict(rcfg), "renderer_fit": renderer_fits,
         "baseline_checkpoints": {**given, **{k: str(v) for k, v in trained.items()}},
-        "missing_baselines": missing, "windows": indices, "horizons_s": list(horizons), "ray_stride": ray_stride})
+        "missing_baselines": missing, "windows": indices, "horizons_s": list(horizons), "ray_stride": ray_stride,
+        "windows_reused": store.reused})
     print(md)
     if missing:
         print(f"not evaluated (give --baseline checkpoints or --train-baselines): {', '.join(missing)}")
