@@ -99,6 +99,43 @@ def random_attention(gen, channels, heads, points, shapes, queries):
     return attn, query, ref, value
 
 
+def test_decoder_block_features_equal_each_block_on_the_concatenation(gen):
+    """The decoder's feature inputs (two matrix products over all blocks) against the formed [B, Q, 2F]
+    concatenation through each block's own layer, in float64: values and the gradients of the features and
+    of every layer's weight and bias; and the whole decoder against that formulation."""
+    from uno.model import ModelConfig
+    from uno.model import ops
+    from uno.model.decoder import ImplicitDecoder
+    cfg = ModelConfig.preset("small")
+    dec = ImplicitDecoder(cfg).double()
+    with torch.no_grad():
+        for p in dec.parameters():
+            p.copy_(torch.randn(p.shape, generator=gen, dtype=torch.float64) * 0.3)
+    z_q = torch.randn(2, 7, cfg.features, generator=gen, dtype=torch.float64, requires_grad=True)
+    z_r = torch.randn(2, 7, cfg.features, generator=gen, dtype=torch.float64, requires_grad=True)
+    z_f = torch.cat([z_q, z_r], dim=-1)
+    expected = torch.cat([layer(z_f) for layer in dec.feature_in], dim=-1)
+    got = dec.block_features(z_q, z_r)
+    torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12)
+    upstream = torch.randn(got.shape, generator=gen, dtype=torch.float64)
+    inputs = [z_q, z_r, *(p for layer in dec.feature_in for p in layer.parameters())]
+    for g_got, g_exp in zip(torch.autograd.grad(got, inputs, upstream), torch.autograd.grad(expected, inputs, upstream)):
+        torch.testing.assert_close(g_got, g_exp, rtol=1e-12, atol=1e-12)
+
+    z = torch.randn(1, 12, 12, cfg.features, generator=gen, dtype=torch.float64)
+    queries = torch.rand(1, 50, 4, generator=gen, dtype=torch.float64) * torch.tensor([8.0, 8.0, 2.0, 3.0],
+                                                                                     dtype=torch.float64)
+    queries[..., :2] += torch.tensor([cfg.x_range[0], cfg.y_range[0]], dtype=torch.float64)
+    loc, q = dec.locate(queries), cfg.normalise(queries)
+    zq = ops.gather(z, loc[:, :, None])
+    dq = dec.offset(torch.relu(dec.offset_residual(dec.offset_feature(zq) + dec.offset_query(q))))
+    zf = torch.cat([zq, ops.gather(z, (loc + dq)[:, :, None])], dim=-1)
+    net = dec.query_in(q)
+    for layer, block in zip(dec.feature_in, dec.blocks):
+        net = block(net + layer(zf))
+    torch.testing.assert_close(dec(z, queries), dec.logit(torch.relu(net)).squeeze(-1), rtol=1e-12, atol=1e-12)
+
+
 def test_msda_matches_a_per_head_reference(gen):
     shapes = [(8, 6), (4, 3), (2, 2)]
     attn, query, ref, value = random_attention(gen, 12, 3, 2, shapes, 10)

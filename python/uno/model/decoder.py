@@ -66,12 +66,21 @@ class ImplicitDecoder(nn.Module):
         h = self.offset_residual(self.offset_feature(z_q) + self.offset_query(q))
         dq = self.offset(torch.relu(h))  # bf16 under autocast; loc + dq stays in the queries' dtype
         z_r = ops.gather(z, (loc + dq)[:, :, None])
-        z_f = torch.cat([z_q, z_r], dim=-1)                                 # [B, Q, 2F]
         net = self.query_in(q)
-        for feature_in, block in zip(self.feature_in, self.blocks):
-            net = block(net + feature_in(z_f))
+        for block, feature in zip(self.blocks, self.block_features(z_q, z_r).chunk(len(self.blocks), dim=-1)):
+            net = block(net + feature)
         out = self.logit(torch.relu(net))
         return out.squeeze(-1) if self.outputs == 1 else out
+
+    def block_features(self, z_q: torch.Tensor, z_r: torch.Tensor) -> torch.Tensor:
+        """Every block's feature input, ``feature_in[i](cat(z_q, z_r))`` side by side [B, Q, blocks * width],
+        as two matrix products over all blocks at once: the [B, Q, 2F] concatenation is never formed and the
+        gathered features are read once, not once per block."""
+        f = z_q.shape[-1]
+        weight = torch.cat([layer.weight for layer in self.feature_in])    # [blocks * width, 2F]
+        bias = torch.cat([layer.bias for layer in self.feature_in])
+        first = nn.functional.linear(z_q, weight[:, :f], bias)
+        return torch.addmm(first.flatten(0, -2), z_r.flatten(0, -2), weight[:, f:].T).view(first.shape)
 
     def replace_output(self, outputs: int) -> None:
         """Replaces the output layer by one of ``outputs`` logits, each starting as a copy of the current
