@@ -297,3 +297,64 @@ def test_rays_from_a_sensor_outside_the_roi_start_at_its_edge():
     torch.testing.assert_close(ends[:2], torch.tensor([[10.0, 4.0, 0.0], [-16.0, 0.0, 1.6]]))
     assert torch.equal(starts[2:], ends[2:])  # zero length: the sampler never draws them
     assert pos.tolist() == [True, False, False, False]
+
+
+def _window_rays(gen, rays: int, points: int) -> dict:
+    """A window dict of random rays from about the sensor, many leaving the small ROI, some parallel to its
+    slabs (a zero x or y step), some of zero length."""
+    origins = torch.randn(rays, 3, generator=gen) * 2
+    points_ = origins + torch.randn(rays, 3, generator=gen) * 20
+    points_[::7, 0] = origins[::7, 0]
+    points_[::11, 1] = origins[::11, 1]
+    points_[::13] = origins[::13]
+    pos = torch.rand(rays, generator=gen) < 0.6
+    return {"points": torch.randn(points, 4, generator=gen) * 10, "rays_origin": origins, "rays_point": points_,
+            "rays_time": torch.rand(rays, generator=gen) * 3, "rays_pos_mask": pos,
+            "rays_neg_mask": torch.ones(rays, dtype=torch.bool)}
+
+
+def _clip_reference(origins, points, pos_mask, roi):
+    """clip_rays_to_roi as first written: bounds made on the device, one window at a time."""
+    lo = torch.tensor([roi[0][0], roi[1][0]], dtype=points.dtype, device=points.device)
+    hi = torch.tensor([roi[0][1], roi[1][1]], dtype=points.dtype, device=points.device)
+    o, d = origins[:, :2], points[:, :2] - origins[:, :2]
+    inside = (o >= lo) & (o < hi)
+    safe = torch.where(d != 0, d, torch.ones_like(d))
+    to_lo, to_hi = (lo - o) / safe, (hi - o) / safe
+    inf = torch.full_like(d, float("inf"))
+    enter = torch.where(d != 0, torch.minimum(to_lo, to_hi), torch.where(inside, -inf, inf))
+    leave = torch.where(d != 0, torch.maximum(to_lo, to_hi), torch.where(inside, inf, -inf))
+    u_in = enter.amax(dim=1).clamp(min=0.0)
+    u_out_raw = leave.amin(dim=1)
+    u_out = torch.maximum(u_out_raw.clamp(max=1.0), u_in.clamp(max=1.0))
+    u_in = u_in.clamp(max=1.0)
+    ray = points - origins
+    return (torch.where((u_in == 0)[:, None], origins, origins + u_in[:, None] * ray),
+            torch.where((u_out == 1)[:, None], points, origins + u_out[:, None] * ray),
+            pos_mask & (u_out_raw >= 1.0) & (u_in < 1.0))
+
+
+@pytest.mark.parametrize("mode", ["balanced", "unbalanced"])
+def test_pseudo_label_batch_is_the_per_window_clip_and_draw(gen, device, mode):
+    """The batch clips all windows' rays at once; the result is bit for bit the per-window clip and draw."""
+    from uno.data import pseudo_labels
+    from uno.train.build import RAY_KEYS, PseudoLabelBatch
+    from uno.train.config import LossSection
+
+    roi = ((-16.0, 24.0), (-20.0, 20.0))
+    loss = LossSection(mode=mode, n_pos=300, n_neg=500)
+    samples = [_window_rays(gen, 4000, 900), _window_rays(gen, 2500, 700)]
+    seeds = [123456789, 42]
+    inputs, labels = PseudoLabelBatch(loss, roi)(samples, seeds, torch.device(device))
+    queries, expected_labels = [], []
+    for sample, seed in zip(samples, seeds):
+        rays = {k: sample[k].to(device) for k in RAY_KEYS}
+        rays["rays_origin"], rays["rays_point"], rays["rays_pos_mask"] = _clip_reference(
+            rays["rays_origin"], rays["rays_point"], rays["rays_pos_mask"], roi)
+        q, y = pseudo_labels(rays, loss.n_pos, loss.n_neg, delta=loss.delta, seed=seed, mode=mode)
+        queries.append(q[0])
+        expected_labels.append(y[0])
+    assert torch.equal(inputs["queries"], torch.stack(queries))
+    assert torch.equal(labels, torch.stack(expected_labels))
+    assert torch.equal(inputs["points"], torch.cat([s["points"] for s in samples]).to(device))
+    assert inputs["points_batch"].tolist() == [0] * 900 + [1] * 700 and inputs["batch_size"] == 2

@@ -19,17 +19,20 @@ def clip_rays_to_roi(origins: torch.Tensor, points: torch.Tensor, pos_mask: torc
     sensor itself leaves a small ROI within the 3 s horizon. Returns (origins [R, 3], points [R, 3],
     pos_mask [R]).
     """
-    lo = torch.tensor([roi[0][0], roi[1][0]], dtype=points.dtype, device=points.device)
-    hi = torch.tensor([roi[0][1], roi[1][1]], dtype=points.dtype, device=points.device)
+    # The bounds made on the host and copied without waiting for the device's stream (a tensor made on
+    # the device from a list is a blocking copy: the host waits for the stream's queued work).
+    lo, hi = torch.tensor([[roi[0][0], roi[1][0]], [roi[0][1], roi[1][1]]], dtype=points.dtype).to(
+        points.device, non_blocking=True)
     o, d = origins[:, :2], points[:, :2] - origins[:, :2]
     # Fractions of the ray at which it crosses each slab's near and far side; a ray parallel to a
     # slab is inside it everywhere or nowhere.
     inside = (o >= lo) & (o < hi)
-    safe = torch.where(d != 0, d, torch.ones_like(d))
+    across = d != 0  # not parallel to the slab
+    safe = torch.where(across, d, 1.0)
     to_lo, to_hi = (lo - o) / safe, (hi - o) / safe
     inf = torch.full_like(d, float("inf"))
-    enter = torch.where(d != 0, torch.minimum(to_lo, to_hi), torch.where(inside, -inf, inf))
-    leave = torch.where(d != 0, torch.maximum(to_lo, to_hi), torch.where(inside, inf, -inf))
+    enter = torch.where(across, torch.minimum(to_lo, to_hi), torch.where(inside, -inf, inf))
+    leave = torch.where(across, torch.maximum(to_lo, to_hi), torch.where(inside, inf, -inf))
     u_in = enter.amax(dim=1).clamp(min=0.0)
     u_out_raw = leave.amin(dim=1)
     u_out = torch.maximum(u_out_raw.clamp(max=1.0), u_in.clamp(max=1.0))

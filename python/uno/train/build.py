@@ -8,6 +8,7 @@ from typing import Optional, Union
 
 import torch
 
+import uno_ext
 from uno.data.rays import clip_rays_to_roi
 from uno.model.renderer import RAY_OBJECTIVES, RendererConfig
 
@@ -75,26 +76,24 @@ class PseudoLabelBatch:
         self.roi = roi
 
     def __call__(self, samples: list, seeds: list, device: torch.device):
-        from uno.data import pseudo_labels
-
-        points, points_batch, queries, labels = [], [], [], []
-        for b, (sample, seed) in enumerate(zip(samples, seeds)):
-            # Straight from the (pinned) window tensors to the device, then packed there.
-            points.append(sample["points"].to(device, non_blocking=True))
-            points_batch.append(torch.full((len(points[-1]),), b, dtype=torch.int64, device=device))
-            rays = {k: sample[k].to(device, non_blocking=True) for k in RAY_KEYS}
-            rays["rays_origin"], rays["rays_point"], rays["rays_pos_mask"] = clip_rays_to_roi(
-                rays["rays_origin"], rays["rays_point"], rays["rays_pos_mask"], self.roi)
-            q, y = pseudo_labels(rays, self.loss.n_pos, self.loss.n_neg, delta=self.loss.delta,
-                                 seed=seed, mode=self.loss.mode)
-            queries.append(q[0])
-            labels.append(y[0])
+        # Straight from the (pinned) window tensors to the device, then packed there; the rays of
+        # all windows are clipped at once (the clip is per ray) and drawn from window by window.
+        points = [s["points"].to(device, non_blocking=True) for s in samples]
+        points_batch = [torch.full((len(p),), b, dtype=torch.int64, device=device) for b, p in enumerate(points)]
+        rays = {k: torch.cat([s[k].to(device, non_blocking=True) for s in samples]) for k in RAY_KEYS}
+        rays["rays_origin"], rays["rays_point"], rays["rays_pos_mask"] = clip_rays_to_roi(
+            rays["rays_origin"], rays["rays_point"], rays["rays_pos_mask"], self.roi)
+        sizes = [len(s["rays_origin"]) for s in samples]
+        per_window = zip(*(rays[k].split(sizes) for k in RAY_KEYS))
+        drawn = [uno_ext.sample_ray_queries(*window_rays, self.loss.n_pos, self.loss.n_neg, self.loss.delta,
+                                            seed, self.loss.mode)[:2]
+                 for window_rays, seed in zip(per_window, seeds)]
         inputs = {"points": torch.cat(points), "points_batch": torch.cat(points_batch),
-                  "batch_size": len(samples), "queries": torch.stack(queries)}
-        return inputs, torch.stack(labels)
+                  "batch_size": len(samples), "queries": torch.stack([q for q, _ in drawn])}
+        return inputs, torch.stack([y for _, y in drawn])
 
 
-# The window's ray tensors that pseudo-labelling reads.
+# The window's ray tensors that pseudo-labelling reads, in the order of uno_ext.sample_ray_queries.
 RAY_KEYS = ("rays_origin", "rays_point", "rays_time", "rays_pos_mask", "rays_neg_mask")
 
 

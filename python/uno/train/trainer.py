@@ -25,6 +25,7 @@ from .config import TrainConfig
 from .distributed import DistInfo, all_reduce_sum, pick_device
 from .losses import class_hits, occupancy_bce
 from .nonfinite import NonFiniteError, NonFiniteGuard, grad_norm
+from .packing import pack_windows, unpack_windows
 from .profiling import StepProfiler
 from .sampler import StepBatchSampler
 from .schedule import lr_at, make_optimizer, make_scheduler
@@ -193,9 +194,9 @@ class Trainer:
         sampler = StepBatchSampler(len(self.dataset), self.windows_per_step, self.dist.rank,
                                    self.dist.world_size, run.seed, start_step=self.step)
         # A private generator: creating the loader must not draw from the global RNG being resumed.
-        loader = DataLoader(self.dataset, batch_sampler=sampler, collate_fn=list,
-                            num_workers=self.cfg.data.num_workers,
-                            generator=torch.Generator().manual_seed(run.seed),
+        workers = self.cfg.data.num_workers
+        loader = DataLoader(self.dataset, batch_sampler=sampler, collate_fn=pack_windows if workers else list,
+                            num_workers=workers, generator=torch.Generator().manual_seed(run.seed),
                             pin_memory=self.device.type == "cuda")
         writer = None
         if self.dist.is_main:
@@ -206,7 +207,7 @@ class Trainer:
         self.model.train()
         losses, window = [], _Window(self.device)
         profiler = StepProfiler(run.profile_steps, self.out_dir, self.device)
-        batches = iter(loader)
+        batches = map(unpack_windows, loader)
         with uno_ext.value_checks(False):
             upcoming = self.prepare(next(batches), self.step) if self.step < end else None
             for step in range(self.step, end):
