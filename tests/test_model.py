@@ -4,11 +4,12 @@ import re
 
 import pytest
 import torch
-from torch.utils._python_dispatch import TorchDispatchMode
 
 import uno_ext
 from uno.model import ModelConfig, UnO, parameter_counts
 from uno.model import ops, summary
+
+from _host_probe import HostDataOps
 
 
 def random_inputs(cfg: ModelConfig, batch_size: int, n_points: int, n_queries: int, gen: torch.Generator,
@@ -90,22 +91,6 @@ def test_config_accepts_yaml_lists():
     cfg = ModelConfig.preset("small", x_range=[-16, 24], point_mlp_widths=[8, 16])
     assert cfg.x_range == (-16.0, 24.0) and cfg.point_mlp_widths == (8, 16)
     assert cfg == ModelConfig.preset("small", point_mlp_widths=(8, 16))
-
-
-class HostDataOps(TorchDispatchMode):
-    """Records the ops that build a tensor from host data (``torch.tensor(...)``: a host-to-device copy on a
-    GPU) or read a device value back (``.item()``, data-dependent shapes): what CUDA graphs cannot capture."""
-
-    HOST = ("lift_fresh", "_local_scalar_dense", "nonzero", "masked_select", "_unique2", "unique_dim")
-
-    def __init__(self):
-        super().__init__()
-        self.seen = []
-
-    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        if func.overloadpacket.__name__ in self.HOST:
-            self.seen.append(str(func))
-        return func(*args, **(kwargs or {}))
 
 
 @pytest.mark.parametrize("preset", ["small", "medium"])

@@ -1,5 +1,6 @@
-"""The pieces that keep a training step off the host: value checks that can be turned off, the
-step profiler's busy-time union, the profiled window, and torch.compile of the network."""
+"""The pieces that keep a training step off the host: value checks that can be turned off, a UnO step
+that reads no device value back, the step profiler's busy-time union, the profiled window, and
+torch.compile of the network."""
 
 import json
 import random
@@ -11,6 +12,7 @@ import uno_ext
 from uno.model import ModelConfig, UnO
 from uno.train.profiling import StepProfiler, busy_time_us
 
+from _host_probe import HostDataOps
 from _train_standin import make_trainer, tiny_config
 
 
@@ -47,6 +49,28 @@ def test_model_finiteness_check_follows_value_checks():
         model.encode(points, batch, 1)
     with uno_ext.value_checks(False):
         model.encode(points, batch, 1)  # no device read: the trainer guards the loss instead
+
+
+def test_a_uno_training_step_reads_no_device_value(tmp_path):
+    """With value checks off (as ``fit`` runs) and the fused AdamW (what the trainer picks on a GPU), a whole
+    UnO step (forward, loss, backward, clipping, the non-finite guard, the update) has no op that waits for
+    the device or makes a tensor from host data. Checked on the CPU, where the same Python runs."""
+    from uno.train import build_trainer, load_config
+    from uno.train.schedule import make_scheduler
+    cfg = load_config("small", [f"run.out_dir={tmp_path}", "data.num_workers=0", "data.options.logs=1",
+                                "data.options.world.duration_s=5.0", "run.progress=false",
+                                "optim.total_steps=3", "optim.warmup_steps=0"])
+    trainer = build_trainer(cfg)
+    trainer.optimizer = torch.optim.AdamW(trainer.model.parameters(), lr=cfg.optim.lr, fused=True)
+    trainer.scheduler = make_scheduler(trainer.optimizer, cfg.optim)
+    samples = [trainer.dataset[i] for i in range(trainer.windows_per_step)]
+    with uno_ext.value_checks(False):
+        trainer.train_step(trainer.prepare(samples, 0), 0)  # the optimizer's state is made here
+        prepared = trainer.prepare(samples, 1)
+        with HostDataOps() as probe:
+            loss, _ = trainer.train_step(prepared, 1)
+    assert probe.seen == []
+    assert torch.isfinite(loss)
 
 
 def test_profiled_steps_write_a_report(tmp_path):
