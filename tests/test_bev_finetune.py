@@ -270,6 +270,20 @@ def test_results_report_collects_runs_into_tables_and_the_figure(tmp_path):
         main(["ablation", "uno_frozen", "--out", str(tmp_path)])
 
 
+def test_a_weights_file_can_be_the_pretraining(tmp_path):
+    """OUT/pretrain/uno/checkpoint.safetensors (e.g. the shipped uno_small) stands in for checkpoint.pt;
+    a checkpoint.pt beside it wins; neither is the clear error."""
+    from uno.jobs.bev_results import _pretrained
+    folder = tmp_path / "pretrain" / "uno"
+    folder.mkdir(parents=True)
+    with pytest.raises(FileNotFoundError, match="checkpoint or weights file"):
+        _pretrained(tmp_path, "uno")
+    (folder / "checkpoint.safetensors").write_bytes(b"weights")
+    assert _pretrained(tmp_path, "uno") == folder / "checkpoint.safetensors"
+    (folder / "checkpoint.pt").write_bytes(b"checkpoint")
+    assert _pretrained(tmp_path, "uno") == folder / "checkpoint.pt"
+
+
 def test_results_next_walks_the_plan_in_order(tmp_path, monkeypatch):
     from uno.jobs import bev_results
 

@@ -24,7 +24,8 @@ GPU, in calls of at most 9 minutes, repeating a stage until it no longer prints 
 or the same plan in one command repeated until it prints the report:
 ``python -m uno.jobs.bev_results next --out OUT $W $F``.
 
-Layout: ``OUT/pretrain/<method>/checkpoint.pt`` (copy a checkpoint there to reuse one),
+Layout: ``OUT/pretrain/<method>/checkpoint.pt`` (copy a checkpoint there to reuse one, or a weights file as
+``checkpoint.safetensors``),
 ``OUT/runs/<method>/<budget>/`` (``checkpoint.pt``, ``finetune.json``, ``bev_eval_<grid>.json``, pictures,
 ``tb/``), and the report's ``OUT/bev_results.md``, ``OUT/bev_results.json``, ``OUT/fig3_bev_map.png``.
 """
@@ -115,10 +116,14 @@ def _ablation_run(out: Path, method: str) -> Path:
 
 
 def _pretrained(out: Path, method: str) -> Path:
+    """``out/pretrain/<method>/checkpoint.pt`` (a ``uno train`` checkpoint), else ``checkpoint.safetensors``
+    beside it (a weights file of ``uno weights``, e.g. a copy of the shipped ``uno_small``)."""
     path = out / "pretrain" / method / "checkpoint.pt"
+    if not path.exists() and path.with_suffix(".safetensors").exists():
+        return path.with_suffix(".safetensors")
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist: run `python -m uno.jobs.bev_results pretrain {method} "
-                                f"--out {out}` first (or copy a {PRETRAIN[method]} checkpoint there)")
+                                f"--out {out}` first (or copy a {PRETRAIN[method]} checkpoint or weights file there)")
     return path
 
 
