@@ -23,6 +23,8 @@ RUNS = {
     "bench_inference.py": (["--device", "cpu", "--preset", "small", "--extent", "6", "--modes", "bf16",
                             "--repeats", "1", "--warmup", "0"], "| bf16 |"),
     "bench_export.py": (OP_RUN + ["--scale", "0.01", "--small"], "| torch.export (.pt2) |"),
+    "bench_loader.py": (["--preset", "small", "--duration", "5", "--windows", "2", "--repeats", "1"],
+                        "| AV2 layout (feather files) |"),
     "gpu_train_step.py": (["--device", "cpu", "--preset", "small", "--steps", "1", "--warmup", "0",
                            "--n-pos", "500", "--n-neg", "500", "--kernels", "3"],
                           "| loss + backward |"),
