@@ -255,10 +255,11 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
         def moving(sample, points, times):
             return held_out.moving_mask(sample["meta"]["index"], torch.cat([points, times[:, None]], 1))
 
-    weights = {name: module_digest(model) for name, model in world_models.items()}
+    weights = {name: [module_digest(model), repr(getattr(model, "cfg", None))]  # weights and model config
+               for name, model in world_models.items()}
     weights.update({f"{name} renderer": module_digest(head) for name, (head, _) in heads.items()})
     store = WindowStore(out / "windows", [data_key, ray_stride, horizons, list(modes), dataclasses.asdict(rcfg),
-                                          THRESHOLDS, RAYTRACING_VOXEL, list(methods), weights, device.type])
+                                          THRESHOLDS, RAYTRACING_VOXEL, list(methods), weights, roi, device.type])
     results = evaluate_forecasts(methods, held_out, indices, device, horizons, period, modes=modes,
                                  ray_stride=ray_stride, roi=roi, moving_fn=moving, progress=progress,
                                  ray_frame=ChallengeFrame(held_out) if cfg.data.dataset == "av2" else None,
