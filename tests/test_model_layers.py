@@ -119,7 +119,8 @@ def test_decoder_block_features_equal_each_block_on_the_concatenation(gen):
     torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12)
     upstream = torch.randn(got.shape, generator=gen, dtype=torch.float64)
     inputs = [z_q, z_r, *(p for layer in dec.feature_in for p in layer.parameters())]
-    for g_got, g_exp in zip(torch.autograd.grad(got, inputs, upstream), torch.autograd.grad(expected, inputs, upstream)):
+    grads = zip(torch.autograd.grad(got, inputs, upstream), torch.autograd.grad(expected, inputs, upstream))
+    for g_got, g_exp in grads:
         torch.testing.assert_close(g_got, g_exp, rtol=1e-12, atol=1e-12)
 
     z = torch.randn(1, 12, 12, cfg.features, generator=gen, dtype=torch.float64)

@@ -119,7 +119,8 @@ BASELINE_FLAGS = {"unbalanced": "Unbalanced UnO", "free-space": "Free-Space-Rend
 
 def _eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", required=True, help="a UnO training checkpoint (uno train / uno demo)")
-    p.add_argument("--out", default="runs/eval", help="output folder; a run into the same folder reuses its saved oracle depths, renderers and scored windows")
+    p.add_argument("--out", default="runs/eval", help="output folder; a run into the same folder reuses its "
+                   "saved oracle depths, renderers and scored windows")
     p.add_argument("--renderer", choices=("paper", "small"), help="renderer preset (default: the model's)")
     p.add_argument("--renderer-steps", type=int, help="most renderer steps (default: the preset's; early "
                                                        "stopping on held-out training windows picks the step)")
