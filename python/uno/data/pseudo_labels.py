@@ -12,16 +12,19 @@ import torch
 import uno_ext
 
 
+RAY_KEYS = ("rays_origin", "rays_point", "rays_time", "rays_pos_mask", "rays_neg_mask")
+"""The window's ray tensors that pseudo-labelling reads, in the order of ``uno_ext.sample_ray_queries``."""
+
+
 def _samples(batch_or_sample: Dict):
     """Yields the rays of each sample of a collated batch (or of one window dict)."""
-    keys = ("rays_origin", "rays_point", "rays_time", "rays_pos_mask", "rays_neg_mask")
     if "rays_batch" not in batch_or_sample:
-        yield tuple(batch_or_sample[k] for k in keys)
+        yield tuple(batch_or_sample[k] for k in RAY_KEYS)
         return
     rb = batch_or_sample["rays_batch"]
     for b in range(int(batch_or_sample["batch_size"])):
         sel = rb == b
-        yield tuple(batch_or_sample[k][sel] for k in keys)
+        yield tuple(batch_or_sample[k][sel] for k in RAY_KEYS)
 
 
 def pseudo_labels(batch_or_sample: Dict, n_pos: int, n_neg: int, delta: float = 0.1, seed: int = 0,

@@ -255,8 +255,7 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
         def moving(sample, points, times):
             return held_out.moving_mask(sample["meta"]["index"], torch.cat([points, times[:, None]], 1))
 
-    weights = {name: [module_digest(model), repr(getattr(model, "cfg", None))]  # weights and model config
-               for name, model in world_models.items()}
+    weights = {name: [module_digest(model), repr(model.cfg)] for name, model in world_models.items()}
     weights.update({f"{name} renderer": module_digest(head) for name, (head, _) in heads.items()})
     store = WindowStore(out / "windows", [data_key, ray_stride, horizons, list(modes), dataclasses.asdict(rcfg),
                                           THRESHOLDS, RAYTRACING_VOXEL, list(methods), weights, roi, device.type])

@@ -8,7 +8,7 @@ from typing import Optional, Union
 
 import torch
 
-import uno_ext
+from uno.data.pseudo_labels import RAY_KEYS, pseudo_labels
 from uno.data.rays import clip_rays_to_roi
 from uno.model.renderer import RAY_OBJECTIVES, RendererConfig
 
@@ -85,16 +85,12 @@ class PseudoLabelBatch:
             rays["rays_origin"], rays["rays_point"], rays["rays_pos_mask"], self.roi)
         sizes = [len(s["rays_origin"]) for s in samples]
         per_window = zip(*(rays[k].split(sizes) for k in RAY_KEYS))
-        drawn = [uno_ext.sample_ray_queries(*window_rays, self.loss.n_pos, self.loss.n_neg, self.loss.delta,
-                                            seed, self.loss.mode)[:2]
-                 for window_rays, seed in zip(per_window, seeds)]
+        drawn = [pseudo_labels(dict(zip(RAY_KEYS, window_rays)), self.loss.n_pos, self.loss.n_neg,
+                               delta=self.loss.delta, seed=seed, mode=self.loss.mode)
+                 for window_rays, seed in zip(per_window, seeds)]                  # [1, N, 4], [1, N] each
         inputs = {"points": torch.cat(points), "points_batch": torch.cat(points_batch),
-                  "batch_size": len(samples), "queries": torch.stack([q for q, _ in drawn])}
-        return inputs, torch.stack([y for _, y in drawn])
-
-
-# The window's ray tensors that pseudo-labelling reads, in the order of uno_ext.sample_ray_queries.
-RAY_KEYS = ("rays_origin", "rays_point", "rays_time", "rays_pos_mask", "rays_neg_mask")
+                  "batch_size": len(samples), "queries": torch.cat([q for q, _ in drawn])}
+        return inputs, torch.cat([y for _, y in drawn])
 
 
 def build_trainer(cfg: TrainConfig, dist_info: Optional[DistInfo] = None, resume: bool = False) -> Trainer:
