@@ -38,7 +38,8 @@ def test_uno_eval_writes_paper_shaped_tables(checkpoint, tmp_path, capsys):
                "Oracle occupancy"}
     assert doc["missing_baselines"] == [] and doc["split"].startswith("synthetic held-out logs (seeds 10000-10000)")
     assert "horizons 0.5, 1, 1.5, 2, 2.5, 3 s (6 per window, 6 frames)" in doc["split"]
-    assert "quick option --windows 1" in doc["split"] and "every 400th ray (quick option" in doc["split"]
+    assert "quick option --windows 1" in doc["split"]
+    assert "every 400th ray of each horizon's sweep (quick option --ray-stride)" in doc["split"]
     assert re.search(r"learned renderers: UnO step [01] of 1 \(stopped by max_steps\), Unbalanced UnO step", doc["split"])
     assert set(doc["renderer_fit"]) == {"UnO", "Unbalanced UnO", "Free-Space-Rendering"}
     assert all(f["chosen_step"] in (0, 1) for f in doc["renderer_fit"].values())
@@ -66,7 +67,7 @@ def test_uno_eval_writes_paper_shaped_tables(checkpoint, tmp_path, capsys):
 
 def test_uno_eval_mode_picks_one_protocol(checkpoint, tmp_path, capsys):
     args = ["eval", "--checkpoint", str(checkpoint), "--out", str(tmp_path), "--renderer-steps", "1",
-            "--windows", "1", "--ray-stride", "400", "--mode", "4d-occ", "--held-out-seed", "777",
+            "--windows", "1", "--rays", "challenge", "--mode", "4d-occ", "--held-out-seed", "777",
             "--horizons", "1,3", *TINY]
     main(args)
     assert "reusing" not in capsys.readouterr().out
@@ -74,6 +75,7 @@ def test_uno_eval_mode_picks_one_protocol(checkpoint, tmp_path, capsys):
     assert f"renderer of UnO: reusing {tmp_path / 'renderer_uno.pt'}" in capsys.readouterr().out
     doc = json.loads((tmp_path / "results.json").read_text())
     assert set(doc["protocols"]) == {"4d-occ"} and doc["split"].startswith("synthetic held-out logs (seeds 777-777)")
+    assert "the AV2 challenge's 20% subset of each horizon's sweep (every 5th return" in doc["split"]
     assert set(doc["protocols"]["4d-occ"]["methods"]["UnO"]["per_horizon"]) == {"1.0s", "3.0s"}
     assert doc["missing_baselines"] == ["Unbalanced UnO", "Free-Space-Rendering", "Depth-Rendering"]
     assert forecast.TABLES["evalkit"] not in (tmp_path / "results.md").read_text()
@@ -115,6 +117,9 @@ def test_uno_eval_only_names_a_part(checkpoint, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["eval", "--checkpoint", str(checkpoint), "--only", "everything", "--out", str(tmp_path)])
     assert "invalid choice: 'everything'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["eval", "--checkpoint", str(checkpoint), "--rays", "challenge", "--ray-stride", "2"])
+    assert "argument '--rays': 'challenge' already scores every 5th ray of each sweep" in capsys.readouterr().err
 
 
 def ray_sample(gen, n, sweeps, dt, origins=None, depth=None, index=0):
@@ -157,6 +162,21 @@ def test_horizons_are_times_whatever_the_stride(gen):
         evaluate(bad, [sample])
     with pytest.raises(ValueError, match="argument 'modes'"):
         evaluate(methods, [sample], modes=("chamfer",))
+
+
+def test_ray_stride_keeps_every_nth_ray_of_each_sweep_from_its_first(gen):
+    """Rays of sweeps 1..30 interleaved (ray i in sweep 1 + i % 30), depth 5 m + i cm: the horizons 0.6 s and
+    1.2 s are sweeps 6 and 12, whose rays are i = 5, 35, 65, ... and 11, 41, 71, ... (ten each)."""
+    sample = ray_sample(gen, 300, sweeps=30, dt=0.1, depth=5 + 0.01 * torch.arange(300.0))
+
+    def kept(stride):
+        rays, chosen = forecast.frame_rays(sample, "cpu", (0.6, 1.2), 0.1, stride, "window 0")
+        assert sorted(chosen.values()) == [6, 12]
+        return torch.round((rays["depth"] - 5) / 0.01).long().tolist()
+
+    assert kept(1) == sorted(list(range(5, 300, 30)) + list(range(11, 300, 30)))
+    assert kept(3) == [5, 11, 95, 101, 185, 191, 275, 281]  # not every 3rd of the two sweeps' rays together
+    assert kept(forecast.CHALLENGE_RAY_STRIDE) == [5, 11, 155, 161]  # the challenge's rays[::5] of each sweep
 
 
 def test_a_horizon_the_data_cannot_give_is_an_error(gen):

@@ -128,7 +128,11 @@ def _eval_arguments(p: argparse.ArgumentParser) -> None:
                                                           "with their best weights so far (named in the results)")
     p.add_argument("--windows", type=int, help="quick option: this many of the non-overlapping held-out "
                                                "windows (default: all of them)")
-    p.add_argument("--ray-stride", type=int, default=1, help="quick option: score every n-th ray (default: all)")
+    p.add_argument("--ray-stride", type=int, default=1, help="quick option: score every n-th ray of each sweep "
+                                                              "(default: all)")
+    p.add_argument("--rays", choices=("all", "challenge"), default="all",
+                   help="rays scored: all of each horizon's sweep, or the AV2 challenge's 20%% subset of each "
+                        "sweep (every 5th return, as its evalkit takes it)")
     p.add_argument("--horizons", help="comma-separated horizons in s (default: the dataset's, e.g. AV2 "
                                       "0.6,1.2,1.8,2.4,3.0)")
     p.add_argument("--held-out-seed", type=int, help="synthetic: seed of the first held-out log (default: "
@@ -150,6 +154,7 @@ def _eval_arguments(p: argparse.ArgumentParser) -> None:
 
 def evaluate(args: argparse.Namespace) -> None:
     """Point cloud forecasting benchmark: renderer, baselines, paper-shaped tables (uno.jobs.benchmark)."""
+    from uno.eval.forecast import CHALLENGE_RAY_STRIDE
     from uno.eval.pointcloud_metrics import MODES
     from uno.jobs.benchmark import run_benchmark
 
@@ -160,8 +165,12 @@ def evaluate(args: argparse.Namespace) -> None:
     given = {"Unbalanced UnO": args.unbalanced, "Free-Space-Rendering": args.free_space,
              "Depth-Rendering": args.depth_rendering}
     horizons = [float(h) for h in args.horizons.split(",")] if args.horizons else None
+    if args.rays == "challenge" and args.ray_stride != 1:
+        raise UsageError("argument '--rays': 'challenge' already scores every 5th ray of each sweep; drop "
+                         "--ray-stride")
+    ray_stride = CHALLENGE_RAY_STRIDE if args.rays == "challenge" else args.ray_stride
     run_benchmark(args.checkpoint, args.out, args.overrides, renderer=args.renderer,
-                  renderer_steps=args.renderer_steps, windows=args.windows, ray_stride=args.ray_stride,
+                  renderer_steps=args.renderer_steps, windows=args.windows, ray_stride=ray_stride,
                   modes=MODES if args.mode == "both" else (args.mode,), baseline_checkpoints=given,
                   train_baselines=args.train_baselines, train_only=[BASELINE_FLAGS[n] for n in args.train_only],
                   eval_root=args.eval_root,

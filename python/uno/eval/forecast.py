@@ -114,16 +114,21 @@ def _frame(mode: str, rays: Dict[str, torch.Tensor], sel: torch.Tensor, depth: t
     return frame_metrics_4docc(o, u, d_gt, d_pred, distances=distances)
 
 
+CHALLENGE_RAY_STRIDE = 5
+"""The AV2 4D occupancy challenge scores a 20% subset of each future sweep: every 5th return of the sweep, in
+its order, from the first (the challenge evalkit's ``generate_groundtruth.py`` takes ``rays[::5]`` per
+sweep)."""
+
+
 def frame_rays(sample: Dict, device, horizons: Sequence[float], period_s: float, ray_stride: int,
                where: str) -> Tuple[Dict[str, torch.Tensor], Dict[str, int]]:
-    """The rays a window is scored on (``future_rays`` of the sweeps nearest ``horizons``, every
-    ``ray_stride``-th) and {horizon label: sweep id} (``select_horizons``)."""
+    """The rays a window is scored on (``future_rays`` of the sweeps nearest ``horizons``; of each sweep's
+    rays, in the sweep's order, every ``ray_stride``-th from its first, so ``CHALLENGE_RAY_STRIDE`` gives
+    the AV2 challenge's subset) and {horizon label: sweep id} (``select_horizons``)."""
     rays = future_rays(sample, device)
     chosen = select_horizons(rays, horizons, period_s, where)
-    keep = torch.zeros_like(rays["sweep"], dtype=torch.bool)
-    for sweep in chosen.values():
-        keep |= rays["sweep"] == sweep
-    keep = torch.nonzero(keep)[:, 0][::ray_stride]
+    per_sweep = [torch.nonzero(rays["sweep"] == sweep)[:, 0][::ray_stride] for sweep in chosen.values()]
+    keep = torch.sort(torch.cat(per_sweep)).values
     return {k: v[keep] for k, v in rays.items()}, chosen
 
 

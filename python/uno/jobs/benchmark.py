@@ -8,7 +8,8 @@ those depths at the dataset's horizons in each protocol (by default both: ``4d-o
 ``results.json``.
 
 Split: by default every non-overlapping window of the held-out logs and every ray of each horizon's sweep;
-``windows`` / ``ray_stride`` are quick options, named in the tables' header when used. The synthetic world's
+``ray_stride=CHALLENGE_RAY_STRIDE`` (``uno eval --rays challenge``) scores the AV2 challenge's 20% subset of
+each sweep instead; ``windows`` / ``ray_stride`` are quick options, named in the tables' header when used. The synthetic world's
 held-out logs use seeds ``held_out_seed``, ``held_out_seed + 1``, ... (default: the training seed + 10 000,
 which no training log uses); for AV2, KITTI or nuScenes, ``eval_root`` names the split folder evaluated (the
 checkpoint's ``data.root`` stays the training windows the renderer learns from).
@@ -28,8 +29,8 @@ from uno.data.rays import horizon_rays, sweep_period_s
 from uno.data.windows import EVAL_HORIZONS_S
 from uno.eval import baselines
 from uno.eval.av2_challenge import ChallengeFrame
-from uno.eval.forecast import (WindowStore, evaluate_forecasts, frame_rays, held_out_windows, paired_bootstrap,
-                               write_results)
+from uno.eval.forecast import (CHALLENGE_RAY_STRIDE, WindowStore, evaluate_forecasts, frame_rays,
+                               held_out_windows, paired_bootstrap, write_results)
 from uno.eval.pointcloud_metrics import MODES
 from uno.eval.ray_training import fit_renderers
 from uno.model.renderer import RendererConfig, RenderHead
@@ -199,8 +200,11 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
         horizon_rays(data[0], "cpu", horizons, period, f"{name} window 0")
 
     indices, how = held_out_windows(held_out, windows)
-    rays = "every ray" if ray_stride == 1 else f"every {ray_stride}th ray (quick option --ray-stride)"
-    split += (f"; {how}: {len(indices)} of {len(held_out)} windows; {rays} of each horizon's sweep; horizons "
+    rays = {1: "every ray of each horizon's sweep",
+            CHALLENGE_RAY_STRIDE: "the AV2 challenge's 20% subset of each horizon's sweep (every 5th return in "
+                                  "the sweep's order, as the challenge's evalkit takes it)"}.get(
+        ray_stride, f"every {ray_stride}th ray of each horizon's sweep (quick option --ray-stride)")
+    split += (f"; {how}: {len(indices)} of {len(held_out)} windows; {rays}; horizons "
               f"{', '.join(f'{h:g}' for h in horizons)} s ({len(horizons)} per window, "
               f"{len(indices) * len(horizons)} frames), sweep nearest each within {period / 2:.3f} s")
     print(f"evaluating on {split}; protocols: {', '.join(modes)}", flush=True)
@@ -257,7 +261,7 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
 
     weights = {name: [module_digest(model), repr(model.cfg)] for name, model in world_models.items()}
     weights.update({f"{name} renderer": module_digest(head) for name, (head, _) in heads.items()})
-    store = WindowStore(out / "windows", [data_key, ray_stride, horizons, list(modes), dataclasses.asdict(rcfg),
+    store = WindowStore(out / "windows", [data_key, ("per sweep", ray_stride), horizons, list(modes), dataclasses.asdict(rcfg),
                                           THRESHOLDS, RAYTRACING_VOXEL, list(methods), weights, roi, device.type])
     results = evaluate_forecasts(methods, held_out, indices, device, horizons, period, modes=modes,
                                  ray_stride=ray_stride, roi=roi, moving_fn=moving, progress=progress,
