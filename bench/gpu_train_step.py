@@ -12,7 +12,9 @@ Prints (1) the step table: median and min wall time of ``--steps`` synchronized 
 warm-up, peak memory and the last loss; (2) the per-phase split of those steps, each phase timed
 by CUDA events on the GPU (host clock on the CPU): pseudo-label sampling, encode, decode,
 loss + backward, optimizer (clip, AdamW, schedule); an interval between two events also holds the
-time the GPU waited for the host in that phase, so the phases add up to the step; (3) one step under torch.profiler: the top
+time the GPU waited for the host in that phase, so the phases add up to the step, and beside each phase
+the operators it dispatches (one more step under a counting ``TorchDispatchMode``, eager only: every
+one is host work, and on a GPU most are a kernel launch); (3) one step under torch.profiler: the top
 ``--kernels`` kernels by self CUDA time and the GPU-busy fraction (union of the kernel and copy
 intervals / the step's span in the trace; on the CPU the top ops by self CPU time).
 ``--compile`` runs encode and decode through ``torch.compile`` (each on its own, so that the
@@ -29,6 +31,7 @@ from dataclasses import replace
 import torch
 from torch.autograd import DeviceType
 from torch.profiler import ProfilerActivity, profile
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from uno.data import SyntheticConfig, SyntheticDataset, collate_windows, pseudo_labels
 from uno.data.rays import clip_rays_to_roi
@@ -91,6 +94,24 @@ class Phases:
         if self.cuda:
             return [a.elapsed_time(b) / 1e3 for a, b in zip(self.marks, self.marks[1:])]
         return [b - a for a, b in zip(self.marks, self.marks[1:])]
+
+
+class CountedPhases(Phases, TorchDispatchMode):
+    """Phases that also count the operators dispatched in each (``counts``, one entry per phase)."""
+
+    def __init__(self, device: torch.device):
+        Phases.__init__(self, device)
+        TorchDispatchMode.__init__(self)
+        self.counts = []
+
+    def mark(self) -> None:
+        super().mark()
+        self.counts.append(0)
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if self.counts:
+            self.counts[-1] += 1
+        return func(*args, **(kwargs or {}))
 
 
 def busy_fraction(prof) -> tuple:
@@ -201,12 +222,19 @@ def main() -> None:
 
     clock = "CUDA events" if cuda else "host clock"
     print(f"\nPer phase ({clock}, median over the {args.steps} steps):\n")
-    print("| phase | ms | % of the step |")
-    print("|---|---|---|")
+    ops = ["-"] * len(PHASES)
+    if not args.compile:  # a dispatch mode would change what the compiled graphs run
+        counted = CountedPhases(dev)
+        with counted:
+            step(args.steps, counted)
+        ops = counted.counts[:len(PHASES)]
+    print("| phase | ms | % of the step | operators dispatched |")
+    print("|---|---|---|---|")
     medians = [statistics.median(r[1][i] for r in runs) for i in range(len(PHASES))]
-    for name, s in zip(PHASES, medians):
-        print(f"| {name} | {s * 1e3:.2f} | {100 * s / sum(medians):.0f}% |")
-    print(f"| sum | {sum(medians) * 1e3:.2f} | 100% |")
+    for name, s, n in zip(PHASES, medians, ops):
+        print(f"| {name} | {s * 1e3:.2f} | {100 * s / sum(medians):.0f}% | {n} |")
+    total_ops = sum(ops) if not args.compile else "-"
+    print(f"| sum | {sum(medians) * 1e3:.2f} | 100% | {total_ops} |")
 
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
     with profile(activities=activities) as prof:

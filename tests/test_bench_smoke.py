@@ -27,7 +27,7 @@ RUNS = {
                         "| AV2 layout (feather files) |"),
     "gpu_train_step.py": (["--device", "cpu", "--preset", "small", "--steps", "1", "--warmup", "0",
                            "--n-pos", "500", "--n-neg", "500", "--kernels", "3"],
-                          "| loss + backward |"),
+                          "| % of the step | operators dispatched |"),
 }
 
 # Runs each script as __main__ with its own argv and the bench folder importable, and marks where
