@@ -222,18 +222,18 @@ def main() -> None:
 
     clock = "CUDA events" if cuda else "host clock"
     print(f"\nPer phase ({clock}, median over the {args.steps} steps):\n")
-    ops = ["-"] * len(PHASES)
+    ops, total_ops = ["-"] * len(PHASES), "-"
     if not args.compile:  # a dispatch mode would change what the compiled graphs run
         counted = CountedPhases(dev)
         with counted:
             step(args.steps, counted)
         ops = counted.counts[:len(PHASES)]
+        total_ops = sum(ops)
     print("| phase | ms | % of the step | operators dispatched |")
     print("|---|---|---|---|")
     medians = [statistics.median(r[1][i] for r in runs) for i in range(len(PHASES))]
     for name, s, n in zip(PHASES, medians, ops):
         print(f"| {name} | {s * 1e3:.2f} | {100 * s / sum(medians):.0f}% | {n} |")
-    total_ops = sum(ops) if not args.compile else "-"
     print(f"| sum | {sum(medians) * 1e3:.2f} | 100% | {total_ops} |")
 
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])

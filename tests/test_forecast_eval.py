@@ -40,7 +40,8 @@ def test_uno_eval_writes_paper_shaped_tables(checkpoint, tmp_path, capsys):
     assert "horizons 0.5, 1, 1.5, 2, 2.5, 3 s (6 per window, 6 frames)" in doc["split"]
     assert "quick option --windows 1" in doc["split"]
     assert "every 400th ray of each horizon's sweep (quick option --ray-stride)" in doc["split"]
-    assert re.search(r"learned renderers: UnO step [01] of 1 \(stopped by max_steps\), Unbalanced UnO step", doc["split"])
+    assert re.search(r"learned renderers: UnO step [01] of 1 \(stopped by max_steps\), Unbalanced UnO step",
+                     doc["split"])
     assert set(doc["renderer_fit"]) == {"UnO", "Unbalanced UnO", "Free-Space-Rendering"}
     assert all(f["chosen_step"] in (0, 1) for f in doc["renderer_fit"].values())
     assert set(doc["bootstrap"]["4d-occ"]["methods"]) == methods - {"UnO"}

@@ -277,7 +277,8 @@ def test_rays_leaving_the_roi_end_at_its_edge_and_lose_their_positive(gen):
     assert torch.equal(starts, origins)
     assert pos.tolist() == [True, False, False, False]
     inside = torch.rand(50, 3, generator=gen) * 10 - 5
-    starts, same, pos_in = clip_rays_to_roi(torch.rand(50, 3, generator=gen), inside, torch.ones(50, dtype=torch.bool), roi)
+    starts, same, pos_in = clip_rays_to_roi(torch.rand(50, 3, generator=gen), inside,
+                                            torch.ones(50, dtype=torch.bool), roi)
     assert torch.equal(same, inside) and pos_in.all()
 
 

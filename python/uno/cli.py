@@ -166,8 +166,8 @@ def evaluate(args: argparse.Namespace) -> None:
              "Depth-Rendering": args.depth_rendering}
     horizons = [float(h) for h in args.horizons.split(",")] if args.horizons else None
     if args.rays == "challenge" and args.ray_stride != 1:
-        raise UsageError("argument '--rays': 'challenge' already scores every 5th ray of each sweep; drop "
-                         "--ray-stride")
+        raise UsageError(f"argument '--rays': 'challenge' already scores every {CHALLENGE_RAY_STRIDE}th ray of "
+                         "each sweep; drop --ray-stride")
     ray_stride = CHALLENGE_RAY_STRIDE if args.rays == "challenge" else args.ray_stride
     run_benchmark(args.checkpoint, args.out, args.overrides, renderer=args.renderer,
                   renderer_steps=args.renderer_steps, windows=args.windows, ray_stride=ray_stride,

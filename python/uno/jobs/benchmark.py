@@ -9,10 +9,10 @@ those depths at the dataset's horizons in each protocol (by default both: ``4d-o
 
 Split: by default every non-overlapping window of the held-out logs and every ray of each horizon's sweep;
 ``ray_stride=CHALLENGE_RAY_STRIDE`` (``uno eval --rays challenge``) scores the AV2 challenge's 20% subset of
-each sweep instead; ``windows`` / ``ray_stride`` are quick options, named in the tables' header when used. The synthetic world's
-held-out logs use seeds ``held_out_seed``, ``held_out_seed + 1``, ... (default: the training seed + 10 000,
-which no training log uses); for AV2, KITTI or nuScenes, ``eval_root`` names the split folder evaluated (the
-checkpoint's ``data.root`` stays the training windows the renderer learns from).
+each sweep instead; ``windows`` / ``ray_stride`` are quick options, named in the tables' header when used.
+The synthetic world's held-out logs use seeds ``held_out_seed``, ``held_out_seed + 1``, ... (default: the
+training seed + 10 000, which no training log uses); for AV2, KITTI or nuScenes, ``eval_root`` names the split
+folder evaluated (the checkpoint's ``data.root`` stays the training windows the renderer learns from).
 """
 
 import dataclasses
@@ -201,8 +201,9 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
 
     indices, how = held_out_windows(held_out, windows)
     rays = {1: "every ray of each horizon's sweep",
-            CHALLENGE_RAY_STRIDE: "the AV2 challenge's 20% subset of each horizon's sweep (every 5th return in "
-                                  "the sweep's order, as the challenge's evalkit takes it)"}.get(
+            CHALLENGE_RAY_STRIDE: f"the AV2 challenge's 20% subset of each horizon's sweep (every "
+                                  f"{CHALLENGE_RAY_STRIDE}th return in the sweep's order, as the challenge's "
+                                  f"evalkit takes it)"}.get(
         ray_stride, f"every {ray_stride}th ray of each horizon's sweep (quick option --ray-stride)")
     split += (f"; {how}: {len(indices)} of {len(held_out)} windows; {rays}; horizons "
               f"{', '.join(f'{h:g}' for h in horizons)} s ({len(horizons)} per window, "
@@ -261,7 +262,8 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
 
     weights = {name: [module_digest(model), repr(model.cfg)] for name, model in world_models.items()}
     weights.update({f"{name} renderer": module_digest(head) for name, (head, _) in heads.items()})
-    store = WindowStore(out / "windows", [data_key, ("per sweep", ray_stride), horizons, list(modes), dataclasses.asdict(rcfg),
+    rays_rule = ("per sweep", ray_stride)  # windows scored under the older stride over all horizons' rays differ
+    store = WindowStore(out / "windows", [data_key, rays_rule, horizons, list(modes), dataclasses.asdict(rcfg),
                                           THRESHOLDS, RAYTRACING_VOXEL, list(methods), weights, roi, device.type])
     results = evaluate_forecasts(methods, held_out, indices, device, horizons, period, modes=modes,
                                  ray_stride=ray_stride, roi=roi, moving_fn=moving, progress=progress,
