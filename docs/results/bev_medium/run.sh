@@ -52,7 +52,7 @@ jobs_list+=("ablation unbalanced" "ablation fsr" "ablation dr")  # UnO's ablatio
 failed=0
 for job in "${jobs_list[@]}"; do
   while [ "$(jobs -rp | wc -l)" -ge "$JOBS" ]; do wait -n || failed=1; done
-  left=$(( MINUTES * 60 - ($(date +%s) - begin) ))
+  left=$(awk "BEGIN {print int($MINUTES * 60) - ($(date +%s) - $begin)}")  # MINUTES may be fractional
   [ "$left" -gt 60 ] || { echo "no time left for: $job (run again to go on)"; continue; }
   read -r -a words <<< "$job"
   log=$OUT/$(echo "$job" | tr ' ' '_' | tr -d -- '-').log
