@@ -5,8 +5,9 @@ Paper preset: UnO (17.6 M parameters, x [-100, 150) x y [-100, 100) at 0.15625 m
 (2000 queries per ray every 0.1 m); ``UNO_BENCH_PRESET=medium`` takes the medium model (0.3125 m). One
 window's Z is encoded once; then ``--rays`` (times ``--scale``) horizontal rays from the sensor are read out
 as ``uno eval`` reads them (``uno.eval.baselines``: inference mode, bf16 autocast on CUDA, ``chunk_rays``
-rays per decoder call, only in-ROI samples decoded), each chunk size of ``CHUNKS``. Before timing, two
-chunk sizes must agree. Goal (issue 13): >= 2e5 rays/s for the learned renderer and the thresholds at the
+rays per decoder call, only in-ROI samples decoded), each chunk size of ``CHUNKS``; then the learned renderer
+once more with the decoder through ``torch.compile(dynamic=True)`` (``--no-compile`` skips it; its depths must
+match the eager ones first). Before timing, two chunk sizes must agree. Goal (issue 13): >= 2e5 rays/s for the learned renderer and the thresholds at the
 paper preset on one H100.
 Run: ``python bench/bench_renderer.py --device cuda`` (after installing the package)
 """
@@ -46,7 +47,7 @@ def horizontal_rays(n, device, gen):
 
 
 def main():
-    args = parse_args(__doc__.splitlines()[0])
+    args = parse_args(__doc__.splitlines()[0], switches=(("--no-compile", "skip the compiled-decoder row"),))
     device = torch.device(args.device)
     gen = torch.Generator().manual_seed(0)
     preset = os.environ.get("UNO_BENCH_PRESET", "paper")
@@ -85,12 +86,22 @@ def main():
             sec = timeit(lambda: method(sample, rays), device, repeats=args.repeats)
             read = max(sec - encode_s, 1e-9)  # a call encodes the window once, then reads the rays
             rows.append((name, chunk, sec, n / read, decoded / read))
+    if not args.no_compile:  # the same read-out, the decoder's kernels fused by inductor
+        chunk = max(c for c in [c for c in CHUNKS if c <= n] or [n])
+        head.cfg = dataclasses.replace(base, chunk_rays=chunk)
+        eager = baselines.LearnedRendering(model, head)(sample, few)
+        model.decoder = torch.compile(model.decoder, dynamic=True)
+        method = baselines.LearnedRendering(model, head)
+        torch.testing.assert_close(method(sample, few), eager, rtol=2e-2, atol=0.2)
+        sec = timeit(lambda: method(sample, rays), device, repeats=args.repeats)
+        read = max(sec - encode_s, 1e-9)
+        rows.append(("learned renderer, compiled decoder", chunk, sec, n / read, decoded / read))
     print(f"| read-out ({preset} preset) | chunk (rays) | call for {n} rays (s) | rays/s (read-out) | decoded "
           f"in-ROI queries/s |")
     print("| --- | ---: | ---: | ---: | ---: |")
     for name, chunk, sec, rps, dps in rows:
         print(f"| {name} | {chunk} | {sec:.3f} | {rps:,.0f} | {dps:,.0f} |")
-    best = max(r[3] for r in rows if r[0] == "learned renderer")
+    best = max(r[3] for r in rows if r[0].startswith("learned renderer"))
     print(f"\ndevice {device}, {base.n_points} samples per ray, {decoded / (n * base.n_points):.0%} of samples "
           f"inside the ROI; encoding the window: {encode_s:.3f} s (excluded from rays/s); best learned-renderer "
           f"rate {best:,.0f} rays/s (goal 200,000)")

@@ -14,9 +14,11 @@ from typing import Callable, Dict, List, Optional, Tuple
 import torch
 
 
-def parse_args(description: str, uno_reference: bool = False) -> argparse.Namespace:
+def parse_args(description: str, uno_reference: bool = False,
+               switches: Tuple[Tuple[str, str], ...] = ()) -> argparse.Namespace:
     """The common flags; ``uno_reference`` adds ``--uno-reference`` (also time uno_ext.reference,
-    the readable reference the op is checked against, as an extra column)."""
+    the readable reference the op is checked against, as an extra column); ``switches`` more on/off
+    flags, (flag, help) each."""
     p = argparse.ArgumentParser(description=description)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (CPU)")
@@ -26,6 +28,8 @@ def parse_args(description: str, uno_reference: bool = False) -> argparse.Namesp
     if uno_reference:
         p.add_argument("--uno-reference", action="store_true",
                        help="also time uno_ext.reference (extra column; slow on the CPU)")
+    for flag, help_text in switches:
+        p.add_argument(flag, action="store_true", help=help_text)
     args = p.parse_args()
     if args.repeats < 1:
         p.error(f"argument --repeats must be >= 1, got {args.repeats}")
