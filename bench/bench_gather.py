@@ -30,7 +30,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
 import uno_ext  # noqa: E402
-from common import Table, copy_bandwidth, describe, fastest, parse_args, timeit  # noqa: E402
+from common import UNO_REFERENCE, Table, copy_bandwidth, describe, fastest, parse_args, timeit  # noqa: E402
 from test_gather import TOLERANCE, assert_all_close, make_inputs, output_and_grads  # noqa: E402
 
 DECODER_QUERIES = 1_800_000
@@ -182,7 +182,7 @@ def forward_backward_of(fn, levels):
 
 
 def main():
-    args = parse_args(__doc__, uno_reference=True)
+    args = parse_args(__doc__, switches=(UNO_REFERENCE,))
     device = torch.device(args.device)
     gen = torch.Generator().manual_seed(0)
     table = Table(copy_bandwidth(device))

@@ -6,9 +6,9 @@ Paper preset: UnO (17.6 M parameters, x [-100, 150) x y [-100, 100) at 0.15625 m
 window's Z is encoded once; then ``--rays`` (times ``--scale``) horizontal rays from the sensor are read out
 as ``uno eval`` reads them (``uno.eval.baselines``: inference mode, bf16 autocast on CUDA, ``chunk_rays``
 rays per decoder call, only in-ROI samples decoded), each chunk size of ``CHUNKS``; then the learned renderer
-once more with the decoder through ``torch.compile(dynamic=True)`` (``--no-compile`` skips it; its depths must
-match the eager ones first). Before timing, two chunk sizes must agree. Goal (issue 13): >= 2e5 rays/s for the learned renderer and the thresholds at the
-paper preset on one H100.
+at the largest chunk once more with the decoder through ``torch.compile(dynamic=True)`` (``--no-compile``
+skips it; its depths must match the eager ones first). Before timing, two chunk sizes must agree. Goal
+(issue 13): >= 2e5 rays/s for the learned renderer and the thresholds at the paper preset on one H100.
 Run: ``python bench/bench_renderer.py --device cuda`` (after installing the package)
 """
 
@@ -75,6 +75,12 @@ def main():
 
     encode_s = timeit(encode, device, repeats=args.repeats)
     rows = []
+
+    def time_readout(name, chunk, method):
+        sec = timeit(lambda: method(sample, rays), device, repeats=args.repeats)
+        read = max(sec - encode_s, 1e-9)  # a call encodes the window once, then reads the rays
+        rows.append((name, chunk, sec, n / read, decoded / read))
+
     for chunk in [c for c in CHUNKS if c <= n] or [n]:
         cfg = dataclasses.replace(base, chunk_rays=chunk)
         head.cfg = cfg
@@ -83,19 +89,13 @@ def main():
                  "learned + 4 thresholds (one decode)": baselines.UnOReadouts(model, head, THRESHOLDS),
                  "expected depth": baselines.ExpectedDepthRendering(model, cfg)}
         for name, method in cases.items():
-            sec = timeit(lambda: method(sample, rays), device, repeats=args.repeats)
-            read = max(sec - encode_s, 1e-9)  # a call encodes the window once, then reads the rays
-            rows.append((name, chunk, sec, n / read, decoded / read))
-    if not args.no_compile:  # the same read-out, the decoder's kernels fused by inductor
-        chunk = max(c for c in [c for c in CHUNKS if c <= n] or [n])
-        head.cfg = dataclasses.replace(base, chunk_rays=chunk)
+            time_readout(name, chunk, method)
+    if not args.no_compile:  # the last chunk size again, the decoder's kernels fused by inductor
         eager = baselines.LearnedRendering(model, head)(sample, few)
         model.decoder = torch.compile(model.decoder, dynamic=True)
         method = baselines.LearnedRendering(model, head)
         torch.testing.assert_close(method(sample, few), eager, rtol=2e-2, atol=0.2)
-        sec = timeit(lambda: method(sample, rays), device, repeats=args.repeats)
-        read = max(sec - encode_s, 1e-9)
-        rows.append(("learned renderer, compiled decoder", chunk, sec, n / read, decoded / read))
+        time_readout("learned renderer, compiled decoder", chunk, method)
     print(f"| read-out ({preset} preset) | chunk (rays) | call for {n} rays (s) | rays/s (read-out) | decoded "
           f"in-ROI queries/s |")
     print("| --- | ---: | ---: | ---: | ---: |")

@@ -22,7 +22,7 @@ from scipy import stats
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 import uno_ext  # noqa: E402
-from common import Table, copy_bandwidth, describe, parse_args, timeit  # noqa: E402
+from common import UNO_REFERENCE, Table, copy_bandwidth, describe, parse_args, timeit  # noqa: E402
 from test_sampler import (P_MIN, arc_coordinates, assert_counts, balanced_parts,  # noqa: E402
                           check_on_segments, draw_sets_respected, make_inputs)
 
@@ -102,7 +102,7 @@ def check(args) -> None:
 
 
 def main() -> None:
-    args = parse_args(__doc__.splitlines()[0], uno_reference=True)
+    args = parse_args(__doc__.splitlines()[0], switches=(UNO_REFERENCE,))
     num_rays = max(1, int(500_000 * args.scale))
     n = max(1, int(900_000 * args.scale))
     gen = torch.Generator().manual_seed(0)

@@ -26,7 +26,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import uno_ext  # noqa: E402
 from uno_ext import reference  # noqa: E402
-from common import Table, copy_bandwidth, describe, fastest, parse_args, timeit  # noqa: E402
+from common import UNO_REFERENCE, Table, copy_bandwidth, describe, fastest, parse_args, timeit  # noqa: E402
 from test_voxelize import GRID_BEV, make_inputs  # noqa: E402
 
 CHANNELS = 128
@@ -118,7 +118,7 @@ def check(inputs: dict, out_dtype: torch.dtype, gen) -> None:
 
 
 def main() -> None:
-    args = parse_args(__doc__.splitlines()[0], uno_reference=True)
+    args = parse_args(__doc__.splitlines()[0], switches=(UNO_REFERENCE,))
     device = args.device
     table = Table(copy_bandwidth(device))
     grid_spec = scaled_grid(args.scale)

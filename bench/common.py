@@ -14,20 +14,19 @@ from typing import Callable, Dict, List, Optional, Tuple
 import torch
 
 
-def parse_args(description: str, uno_reference: bool = False,
-               switches: Tuple[Tuple[str, str], ...] = ()) -> argparse.Namespace:
-    """The common flags; ``uno_reference`` adds ``--uno-reference`` (also time uno_ext.reference,
-    the readable reference the op is checked against, as an extra column); ``switches`` more on/off
-    flags, (flag, help) each."""
+# Also time uno_ext.reference, the readable reference the op is checked against, as an extra column.
+UNO_REFERENCE = ("--uno-reference", "also time uno_ext.reference (extra column; slow on the CPU)")
+
+
+def parse_args(description: str, switches: Tuple[Tuple[str, str], ...] = ()) -> argparse.Namespace:
+    """The common flags, and ``switches``: a bench's own on/off flags, (flag, help) each (e.g.
+    ``UNO_REFERENCE``)."""
     p = argparse.ArgumentParser(description=description)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (CPU)")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--scale", type=float, default=1.0, help="multiply the paper-scale sizes")
     p.add_argument("--markdown", action="store_true", help="print the table as Markdown")
-    if uno_reference:
-        p.add_argument("--uno-reference", action="store_true",
-                       help="also time uno_ext.reference (extra column; slow on the CPU)")
     for flag, help_text in switches:
         p.add_argument(flag, action="store_true", help=help_text)
     args = p.parse_args()
