@@ -30,8 +30,8 @@ class DynamicConv2d(nn.Module):
         mix = torch.softmax(self.attention(x.mean(dim=(2, 3))), dim=1)       # [B, K]
         # One matrix product mixes the kernels (an einsum dispatches several permutes and views per call).
         weights = (mix @ self.weight.flatten(1)).view(-1, *self.weight.shape[1:])  # [B, C_out, C_in, 3, 3]
-        if x.shape[0] == 1:  # training runs one sample per GPU: one call, no slicing
-            return F.conv2d(x, weights[0], stride=self.stride, padding=1)
         # One convolution per sample keeps channels_last (a grouped convolution would need a copy of x).
-        return torch.cat([F.conv2d(x[b:b + 1], weights[b], stride=self.stride, padding=1)
-                          for b in range(x.shape[0])])
+        # Training runs one sample per GPU: x itself then, not a slice (whose backward would copy the gradient).
+        samples = (x,) if x.shape[0] == 1 else x.split(1)
+        outs = [F.conv2d(s, weights[b], stride=self.stride, padding=1) for b, s in enumerate(samples)]
+        return outs[0] if len(outs) == 1 else torch.cat(outs)
