@@ -4,19 +4,26 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.uno-installed
+# pytest-xdist workers; tests/conftest.py gives each its share of the cores' threads.
+TEST_WORKERS ?= 2
 
 $(STAMP): pyproject.toml CMakeLists.txt $(wildcard csrc/*) $(wildcard uno_ext/*.py)
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q "torch==2.13.0" pybind11 scikit-build-core cmake ninja pytest
+	$(PY) -m pip install -q "torch==2.13.0" pybind11 scikit-build-core cmake ninja pytest pytest-xdist
 	$(PY) -m pip install -q --no-build-isolation -e ".[test]"
 	touch $(STAMP)
 
-.PHONY: install test demo bench
+.PHONY: install test test-slow demo bench
 install: $(STAMP)
 
+# `make test` leaves out the tests marked slow (long end-to-end and compile runs) and says how many;
+# `make test-slow` runs those; CI (.ci/run) runs both.
 test: $(STAMP)
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -n $(TEST_WORKERS) -m "not slow" tests
+
+test-slow: $(STAMP)
+	$(PY) -m pytest -q -n $(TEST_WORKERS) -m slow tests
 
 demo: $(STAMP)
 	$(VENV)/bin/uno demo --out runs/demo

@@ -1,7 +1,7 @@
 """One UnO training step as the trainer takes it, timed and split into phases.
 
 The config preset (``--preset``, default ``paper``: batch 1, 900k + 900k queries, bf16 autocast on
-the GPU) gives the model (``uno.train.build.build_model``), the optimizer
+the GPU) gives the model (``uno.loading.build.build_model``), the optimizer
 (``uno.train.schedule.make_optimizer``, the trainer's), the loss (``occupancy_bce``), gradient
 clipping and the learning-rate schedule. Data: the first window of one synthetic log of the
 config's rig, moved to the device once (the host-to-device copy is outside the step). Each step
@@ -36,8 +36,9 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from uno.data import SyntheticConfig, SyntheticDataset, collate_windows, pseudo_labels
 from uno.data.rays import clip_rays_to_roi
 from uno.model import parameter_counts
-from uno.train.build import build_model, replace_nested
-from uno.train.config import load_config
+from uno.loading.build import build_model
+from uno.registry import replace_nested
+from uno.loading.config import load_config
 from uno.train.losses import occupancy_bce
 from uno.train.schedule import make_optimizer, make_scheduler
 

@@ -27,7 +27,7 @@ DATA = ("data.num_workers=4", "data.options.cache_sweeps=true")
 def train(out: Path, gpus: int, steps: int, *overrides: str) -> Path:
     """Runs ``uno train --config paper`` on ``gpus`` processes; returns its TensorBoard folder."""
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={gpus}",
-           "-m", "uno.cli", "train", "--config", "paper", "--out", str(out),
+           "--no-python", str(Path(sys.executable).with_name("uno")), "train", "--config", "paper", "--out", str(out),
            f"optim.total_steps={steps}", f"run.log_every={LOG_EVERY}", f"run.checkpoint_every={steps}",
            "run.progress=false", *DATA, *overrides]
     print("+", " ".join(cmd), flush=True)

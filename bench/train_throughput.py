@@ -21,7 +21,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 def run(name, config, steps, out, overrides, log_every):
     run_dir = out / name
-    args = [sys.executable, "-m", "uno.cli", "train", "--config", config, "--out", str(run_dir),
+    args = [str(Path(sys.executable).with_name("uno")), "train", "--config", config, "--out", str(run_dir),
             f"optim.total_steps={steps}", f"optim.warmup_steps={steps // 10}", f"run.log_every={log_every}", f"run.checkpoint_every={steps}",
             f"run.profile_steps=[{steps - 2 * log_every}, {steps - log_every}]", "run.progress=false",
             *overrides]

@@ -84,14 +84,16 @@ void for_each_ray(const at::Tensor& origins, const at::Tensor& ends, const PerRa
 at::Tensor grid_raycast_first_hit_cpu(const at::Tensor& origins_in, const at::Tensor& ends_in,
                                       const at::Tensor& occupancy_in, c10::ArrayRef<double> lower,
                                       c10::ArrayRef<double> voxel_size) {
-  const at::Tensor origins = dense(origins_in), ends = dense(ends_in),
-                   occupancy = dense(occupancy_in);
+  // The occupancy grid is read with its strides, never copied (it may be an expanded view).
+  const at::Tensor origins = dense(origins_in), ends = dense(ends_in), &occupancy = occupancy_in;
   const raycast::GridSpec g = raycast::check_first_hit_args(origins, ends, occupancy, lower,
                                                             voxel_size, c10::DeviceType::CPU);
   at::Tensor depth = at::empty({origins.size(0)}, origins.options());
   AT_DISPATCH_FLOATING_TYPES(origins.scalar_type(), "grid_raycast_first_hit_cpu", [&] {
     for_each_ray<scalar_t>(origins, ends, raycast::FirstHitRay<scalar_t>{
-        g, occupancy.const_data_ptr<bool>(), depth.mutable_data_ptr<scalar_t>()});
+        g, occupancy.const_data_ptr<bool>(),
+        {occupancy.stride(2), occupancy.stride(1), occupancy.stride(0)},
+        depth.mutable_data_ptr<scalar_t>()});
   });
   return depth;
 }

@@ -8,13 +8,17 @@
 // A segment o -> e is p(t) = o + t (e - o), t in [0, 1]. It passes through a cell when it spends a
 // positive range of t inside it: touching a face, edge or corner is not entering. Which cells a
 // segment passes through along each axis, and its first and last cell, are exact (see traverse);
-// only the order of crossings on different axes uses rounded float64 parameters. All arithmetic is
-// float64, rounded to nearest with no fused multiply-add, whatever the input dtype, so the CPU loop,
-// the CUDA kernel and uno_ext/reference/raycast.py agree bit for bit. No step divides by a
-// difference that can be zero or multiplies by an infinite reciprocal, so subnormal directions and
-// voxel sizes give no NaN, and lengths use a scaled norm (no overflow below 1.8e308 m).
+// only the order of crossings on different axes uses rounded float64 parameters (measured from
+// where the segment enters the grid's box when it starts far away, so that a segment from -1e300
+// to 1e300 resolves metre-sized cells). All arithmetic is float64, rounded to nearest with no
+// fused multiply-add, whatever the input dtype, so the CPU loop, the CUDA kernel and
+// uno_ext/reference/raycast.py agree bit for bit. No step divides by a difference that can be zero
+// or multiplies by an infinite reciprocal, so subnormal directions and voxel sizes give no NaN, and
+// lengths use a scaled norm (no overflow below 1.8e308 m).
 //
-// Tensors of any strides (common.h's dense): a non-contiguous one is read through a copy.
+// Rays of any strides (common.h's dense): a non-contiguous one is read through a copy. The
+// occupancy grid is read in place with its own strides (an expanded or sliced grid is never
+// copied: a [1, 1, 2^31] expansion of one cell costs no 2 GiB).
 //
 // grid_raycast_first_hit(origins [R, 3], ends [R, 3] (float32 | float64), occupancy [nz, ny, nx]
 //                        bool, lower [3], voxel_size [3]) -> depth [R] (origins' dtype, metres)
@@ -129,14 +133,14 @@ UNO_HD int64_t point_cell(const GridSpec& g, const double p[3]) {
   return (c[2] * g.n[1] + c[1]) * g.n[0] + c[0];
 }
 
-// One axis of a segment o -> e: the difference d = e - o and the parameter t = (P - o) / d at which
-// the segment crosses the coordinate P, both correctly rounded from the rounded differences. When
-// e - o overflows (coordinates near +-1.8e308), both differences are taken at half scale (exact for
-// numbers that large), so d and every crossing stay finite. A crossing of a plane strictly between
-// o and e lies in [0, 1]: rounding is monotone and |P - o| <= |e - o|.
+// One axis of a segment o -> e: the difference d = e - o and the parameter at which the segment
+// crosses the coordinate P, (P - r) / d, measured from a reference point r on the segment (o, or
+// where the segment enters the grid's box: see traverse). When e - o overflows (coordinates near
+// +-1.8e308), both differences are taken at half scale (exact for numbers that large), so d and
+// every crossing stay finite.
 struct AxisLine {
-  double o, d, scale;
-  UNO_HD AxisLine(double o_, double e) : o(o_), d(sub_rn(e, o_)), scale(1.0) {
+  double o, d, scale, r;
+  UNO_HD AxisLine(double o_, double e) : o(o_), d(sub_rn(e, o_)), scale(1.0), r(o_) {
     if (!is_finite(d)) {
       scale = 0.5;
       d = sub_rn(mul_rn(e, 0.5), mul_rn(o_, 0.5));
@@ -144,36 +148,80 @@ struct AxisLine {
   }
   UNO_HD double half_d() const { return scale == 1.0 ? mul_rn(d, 0.5) : d; }
   UNO_HD double crossing(double p) const {
-    return div_rn(sub_rn(mul_rn(p, scale), mul_rn(o, scale)), d);
+    return div_rn(sub_rn(mul_rn(p, scale), mul_rn(r, scale)), d);
+  }
+  // The coordinate at parameter t (from o), o + t d.
+  UNO_HD double at(double t) const {
+    return scale == 1.0 ? add_rn(o, mul_rn(t, d))
+                        : mul_rn(add_rn(mul_rn(o, 0.5), mul_rn(t, d)), 2.0);
   }
 };
 
-// Calls visit(flat_cell, t_enter) for each cell the segment o -> e passes through, in order, until
-// visit returns true; t_enter in [0, 1] is where the segment enters the cell (0 for the cell it
-// starts in).
+// Where a segment that starts far outside the grid's box enters it: the largest parameter t0 at
+// which it crosses the box's near face on an axis. Crossings are then measured from the entry
+// point r = p(t0) instead of from o, so that a segment from -1e300 to 1e300 still tells the
+// crossings of metre-sized cells apart (from o they would all round to t = 0.5). On the entry axis
+// r is the face itself; on the others it is rounded relative to the distance from o. Only a start
+// that travels more than kFar box extents along some axis before entering is "far": nearer starts
+// keep t0 = 0 and r = o, where crossings lose less than about 2^-32 of the box to rounding and
+// ties at edges and corners of dyadic inputs stay exact.
+constexpr double kFar = 0x1p20;
+
+UNO_HD double enter_box(const GridSpec& g, AxisLine line[3]) {
+  double t0 = 0.0;
+  int entry = -1;
+  double face = 0.0;
+  for (int a = 0; a < 3; ++a) {
+    if (line[a].d == 0.0) continue;
+    const bool forward = line[a].d > 0.0;
+    const double f = plane(g, a, forward ? 0 : g.n[a]);
+    if (forward ? line[a].o < f : line[a].o > f) {
+      const double t = line[a].crossing(f);
+      if (t > t0) {
+        t0 = t;
+        entry = a;
+        face = f;
+      }
+    }
+  }
+  if (entry < 0) return 0.0;
+  bool far = false;  // |t0 (e - o)| > kFar (upper - lower) on some axis, at half scale
+  for (int a = 0; a < 3; ++a) {
+    const double half_extent = sub_rn(mul_rn(plane(g, a, g.n[a]), 0.5), mul_rn(g.lower[a], 0.5));
+    far = far || fabs(mul_rn(t0, line[a].half_d())) > mul_rn(kFar, half_extent);
+  }
+  if (!far) return 0.0;
+  for (int a = 0; a < 3; ++a) line[a].r = a == entry ? face : line[a].at(t0);
+  return t0;
+}
+
+// Calls visit(offset, t_enter) for each cell the segment o -> e passes through, in order, until
+// visit returns true; offset = ix * stride[0] + iy * stride[1] + iz * stride[2] (element strides of
+// the caller's grid tensor, any non-negative values: an expanded tensor is read in place) and
+// t_enter in [0, 1] is where the segment enters the cell (0 for the cell it starts in).
 //
 // Along each axis the cells the segment passes through are decided exactly, by comparing o and e
 // with the planes: it starts in the cell holding o (on a plane: the cell on the side it moves to),
 // ends in the cell holding e (on a plane: the cell it comes from, so touching a face is not
 // entering), and crosses every plane strictly between. Only the order of crossings on different
-// axes uses the rounded parameters: where two crossings round to the same t, the cell between them
-// is skipped (exactly right when the segment passes through an edge or corner, and a miss of a cell
-// spent less than an ulp of t in otherwise); where a true tie rounds apart, a cell next to the
-// edge or corner is visited at a parameter interval of a few ulps. The start and end cells are always
-// visited (they hold a positive length of the segment exactly). A segment lying in a plane of an
-// axis it is parallel to belongs to the cell above that plane.
+// axes uses the rounded parameters (measured from the grid's box, see enter_box): where two
+// crossings round to the same value, the cell between them is skipped (exactly right when the
+// segment passes through an edge or corner, and a miss of a cell spent less than an ulp in
+// otherwise); where a true tie rounds apart, a cell next to the edge or corner is visited at a
+// parameter interval of a few ulps. The start and end cells are always visited (they hold a
+// positive length of the segment exactly). A segment lying in a plane of an axis it is parallel
+// to belongs to the cell above that plane.
 template <class Visit>
-UNO_HD void traverse(const GridSpec& g, const double o[3], const double e[3], Visit& visit) {
-  const AxisLine line[3] = {AxisLine(o[0], e[0]), AxisLine(o[1], e[1]), AxisLine(o[2], e[2])};
+UNO_HD void traverse(const GridSpec& g, const double o[3], const double e[3],
+                     const int64_t stride[3], Visit& visit) {
+  AxisLine line[3] = {AxisLine(o[0], e[0]), AxisLine(o[1], e[1]), AxisLine(o[2], e[2])};
   int64_t c[3], last[3], step[3];
-  double t_next[3];  // where the segment crosses the next plane along each axis, INFINITY if none
   for (int a = 0; a < 3; ++a) {
     const int64_t n = g.n[a];
     if (line[a].d == 0.0) {  // e == o along a (exact: rounding a nonzero difference is nonzero)
       c[a] = last[a] = axis_cell(g, a, o[a], false);
       if (c[a] < 0 || c[a] >= n) return;
       step[a] = 0;
-      t_next[a] = INFINITY;
       continue;
     }
     const bool forward = line[a].d > 0.0;
@@ -181,12 +229,19 @@ UNO_HD void traverse(const GridSpec& g, const double o[3], const double e[3], Vi
     c[a] = axis_cell(g, a, o[a], !forward);
     last[a] = axis_cell(g, a, e[a], forward);
     if (forward ? (last[a] < 0 || c[a] >= n) : (last[a] >= n || c[a] < 0)) return;
-    t_next[a] = c[a] == last[a] ? INFINITY
-                                : line[a].crossing(plane(g, a, c[a] + (forward ? 1 : 0)));
+  }
+  // Crossings below are parameters from the box entry t0: the reported t_enter is t0 + them,
+  // clamped to [0, 1] (a crossing rounded from the entry point may fall an ulp outside).
+  const double t0 = enter_box(g, line);
+  auto t_enter = [&](double s) { return fmin(fmax(add_rn(t0, s), 0.0), 1.0); };
+  double t_next[3];  // the next plane crossing along each axis, INFINITY if none
+  for (int a = 0; a < 3; ++a) {
+    t_next[a] = step[a] == 0 || c[a] == last[a]
+                    ? INFINITY
+                    : line[a].crossing(plane(g, a, c[a] + (step[a] > 0 ? 1 : 0)));
   }
 
-  const int64_t stride[3] = {1, g.n[0], g.n[0] * g.n[1]};
-  int64_t flat = c[0] * stride[0] + c[1] * stride[1] + c[2] * stride[2];  // meaningful when inside
+  int64_t offset = c[0] * stride[0] + c[1] * stride[1] + c[2] * stride[2];  // meaningful inside
   double t = 0.0;
   bool first = true;
   // Each pass crosses one plane of the grid (c starts in [-1, n] per axis), so this ends within
@@ -199,17 +254,23 @@ UNO_HD void traverse(const GridSpec& g, const double o[3], const double e[3], Vi
     const bool at_end = s == INFINITY;  // no plane left to cross: the end cell
     const bool inside = c[0] >= 0 && c[0] < g.n[0] && c[1] >= 0 && c[1] < g.n[1] && c[2] >= 0 &&
                         c[2] < g.n[2];
-    if (inside && (first || at_end || s > t) && visit(flat, t)) return;
+    if (inside && (first || at_end || s > t) && visit(offset, first ? 0.0 : t_enter(t))) return;
     if (at_end) return;
     c[a] += step[a];
     if (step[a] > 0 ? c[a] >= g.n[a] : c[a] < 0) return;  // left the grid for good
-    flat += step[a] * stride[a];
+    offset += step[a] * stride[a];
     t = s;
     first = false;
     t_next[a] = c[a] == last[a] ? INFINITY
                                 : line[a].crossing(plane(g, a, c[a] + (step[a] > 0 ? 1 : 0)));
   }
 }
+
+// Element strides of a dense [nz, ny, nx] grid.
+struct DenseStrides {
+  int64_t s[3];
+  UNO_HD explicit DenseStrides(const GridSpec& g) : s{1, g.n[0], g.n[0] * g.n[1]} {}
+};
 
 // Euclidean length of d (3 components, finite) without overflow or underflow in the squares.
 UNO_HD double scaled_norm(double dx, double dy, double dz) {
@@ -220,7 +281,7 @@ UNO_HD double scaled_norm(double dx, double dy, double dz) {
 }
 
 struct FirstOccupied {
-  const bool* occupancy;
+  const bool* occupancy;  // read at offset ix * stride[0] + iy * stride[1] + iz * stride[2]
   double t_hit;
   UNO_HD bool operator()(int64_t cell, double t) {
     if (!occupancy[cell]) return false;
@@ -229,12 +290,13 @@ struct FirstOccupied {
   }
 };
 
-// Depth in metres from o to the first occupied cell along o -> e, +inf when none.
+// Depth in metres from o to the first occupied cell along o -> e, +inf when none; the occupancy
+// grid is read with element strides `stride` (x, y, z).
 UNO_HD double first_hit_depth(const GridSpec& g, const double o[3], const double e[3],
-                              const bool* occupancy) {
+                              const bool* occupancy, const int64_t stride[3]) {
   if (!all_finite(o) || !all_finite(e)) return INFINITY;
   FirstOccupied probe{occupancy, INFINITY};
-  traverse(g, o, e, probe);
+  traverse(g, o, e, stride, probe);
   if (probe.t_hit == INFINITY) return INFINITY;
   if (probe.t_hit == 0.0) return 0.0;
   const AxisLine x(o[0], e[0]), y(o[1], e[1]), z(o[2], e[2]);
@@ -269,7 +331,8 @@ UNO_HD void mark_free_cells(const GridSpec& g, const double o[3], const double p
                             uint8_t* codes) {
   if (!all_finite(o) || !all_finite(p)) return;
   MarkFree mark{codes};
-  traverse(g, o, p, mark);
+  const DenseStrides dense_strides(g);
+  traverse(g, o, p, dense_strides.s, mark);
 }
 
 // Pass 2 of visibility (after every pass-1 mark): the point's cell becomes occupied.
@@ -286,9 +349,10 @@ template <typename scalar_t>
 struct FirstHitRay {
   GridSpec g;
   const bool* occupancy;
+  int64_t stride[3];  // occupancy's element strides along x, y, z
   scalar_t* depth;
   UNO_HD void operator()(int64_t r, const double o[3], const double e[3]) const {
-    depth[r] = static_cast<scalar_t>(first_hit_depth(g, o, e, occupancy));
+    depth[r] = static_cast<scalar_t>(first_hit_depth(g, o, e, occupancy, stride));
   }
 };
 

@@ -119,19 +119,28 @@ UNO_HD double squared_norm(double dx, double dy, double dz) {
 #endif
 }
 
-// |d| without squaring out of range: where |d|^2 overflows or falls below the normal range
-// (|d| beyond about 1e154 or under 1e-145), the components are first scaled by a power of two,
-// which is exact, so that a finite non-zero ray never gets length 0 or inf. Other rays take the
-// plain path, and host and device round every step alike. A non-finite component gives a
-// non-finite length.
-UNO_HD double ray_length(double dx, double dy, double dz) {
+// The power of two 2^e by which d is divided before squaring: 0 where |d|^2 is in range (the
+// plain path, taken by finite |d| from about 1e-145 to 1e154, and by non-finite d), else the
+// exponent of d's largest component, which scales the components exactly into range.
+UNO_HD int norm_exponent(double dx, double dy, double dz) {
   const double sq = squared_norm(dx, dy, dz);
-  if (sq >= 0x1p-968 && is_finite(sq)) return sqrt(sq);  // components' squares lose < 2^-54
-  if (!is_finite(dx) || !is_finite(dy) || !is_finite(dz)) return sq;  // NaN or inf
+  if (sq >= 0x1p-968 && is_finite(sq)) return 0;  // components' squares lose < 2^-54
+  if (!is_finite(dx) || !is_finite(dy) || !is_finite(dz)) return 0;  // NaN or inf
   const double m = fmax(fabs(dx), fmax(fabs(dy), fabs(dz)));
-  if (m == 0.0) return 0.0;
-  const int e = ilogb(m);
-  return ldexp(sqrt(squared_norm(ldexp(dx, -e), ldexp(dy, -e), ldexp(dz, -e))), e);
+  return m == 0.0 ? 0 : ilogb(m);
+}
+
+// |d| 2^-e for e = norm_exponent(d): a normal number for every finite non-zero d.
+UNO_HD double scaled_length(double dx, double dy, double dz, int e) {
+  return sqrt(squared_norm(ldexp(dx, -e), ldexp(dy, -e), ldexp(dz, -e)));
+}
+
+// |d| without squaring out of range, so that a finite non-zero ray never gets length 0 or inf.
+// Other rays take the plain path, and host and device round every step alike. A non-finite
+// component gives a non-finite length.
+UNO_HD double ray_length(double dx, double dy, double dz) {
+  const int e = norm_exponent(dx, dy, dz);
+  return ldexp(scaled_length(dx, dy, dz, e), e);
 }
 
 // The segments of a ray with origin s, return p and time `time` (pos / neg: its mask entries).
@@ -248,13 +257,18 @@ UNO_HD Sample place_on(const Segments& seg, const scalar_t* s, const scalar_t* p
   Sample out;
   out.positive = plan.balanced ? d.positive_row
                                : d.u_label * (seg.neg + seg.pos) >= seg.neg;
-  // Positives step u * delta past p along the unit direction (formed per component, so that a
-  // ray of subnormal length does not overflow delta / length); negatives sit at s + u (p - s),
-  // u in (0, 1).
+  // Positives step u * delta past p along the unit direction, negatives sit at s + u (p - s),
+  // u in (0, 1). The unit direction is formed from the scaled components (norm_exponent): a
+  // ray of subnormal length |p - s| has a length rounded to a few bits, and dividing by it would
+  // step off the ray (or past p + delta).
+  double dc[3];
+  for (int c = 0; c < 3; ++c) dc[c] = static_cast<double>(p[c]) - s[c];
+  const int e = norm_exponent(dc[0], dc[1], dc[2]);
+  const double scaled = scaled_length(dc[0], dc[1], dc[2], e);
   const double past = d.u_along * plan.delta;
   for (int c = 0; c < 3; ++c) {
-    const double dc = static_cast<double>(p[c]) - s[c];
-    out.xyz[c] = out.positive ? p[c] + past * (dc / seg.length) : s[c] + d.u_along * dc;
+    const double unit = ldexp(dc[c], -e) / scaled;
+    out.xyz[c] = out.positive ? p[c] + past * unit : s[c] + d.u_along * dc[c];
   }
   return out;
 }

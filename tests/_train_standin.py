@@ -11,7 +11,7 @@ import time
 
 import torch
 
-from uno.train.config import TrainConfig, from_dict, apply_override
+from uno.loading.config import TrainConfig, apply_override, from_dict
 from uno.train.trainer import Trainer, seed_everything
 
 

@@ -13,6 +13,46 @@ import uno_ext  # noqa: F401  (registers torch.ops.uno)
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
 
+def pytest_configure(config):
+    """Under pytest-xdist, each worker takes its share of the cores (one each for `-n 2` on 2 cores):
+    workers that each start a thread per core only contend. The processes a test starts inherit the
+    share through OMP_NUM_THREADS. No result may depend on it: the ops' tests check 1 and 2 threads
+    agree, and a test comparing runs bit for bit runs them with one thread count."""
+    workers = os.environ.get("PYTEST_XDIST_WORKER_COUNT")
+    if workers:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        threads = max(1, cores // int(workers))
+        torch.set_num_threads(threads)
+        os.environ["OMP_NUM_THREADS"] = str(threads)
+
+
+# What `-m "not slow"` (`make test`) left out, said at the end of the run. Under pytest-xdist the workers
+# collect and deselect, so each hands its count back to the controller, which prints it.
+def pytest_deselected(items):
+    if items:
+        config = items[0].config
+        config._uno_slow_left_out = (getattr(config, "_uno_slow_left_out", 0)
+                                     + sum(1 for item in items if item.get_closest_marker("slow")))
+
+
+def pytest_sessionfinish(session):
+    if hasattr(session.config, "workeroutput"):  # an xdist worker
+        session.config.workeroutput["uno_slow_left_out"] = getattr(session.config, "_uno_slow_left_out", 0)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error):  # xdist's controller, as each worker finishes
+    left_out = getattr(node, "workeroutput", {}).get("uno_slow_left_out", 0)
+    node.config._uno_slow_left_out = max(getattr(node.config, "_uno_slow_left_out", 0), left_out)
+
+
+def pytest_terminal_summary(terminalreporter, config):
+    left_out = getattr(config, "_uno_slow_left_out", 0)
+    if left_out and not hasattr(config, "workeroutput"):
+        terminalreporter.write_line(f"left out: {left_out} tests marked slow; `make test-slow` runs them; "
+                                    "CI (.ci/run) runs both")
+
+
 def pytest_generate_tests(metafunc):
     if "device" in metafunc.fixturenames:
         metafunc.parametrize("device", DEVICES)

@@ -10,12 +10,15 @@ import torch
 
 from uno.data import Av2Dataset, WindowConfig
 from uno.data.bev_labels import BoxTracks, bev_labels, resolve_classes
-from uno.train import load_checkpoint, save_checkpoint
-from uno.train.build import build_model
-from uno.train.checkpoint import rng_state
-from uno.train.config import load_config
-from uno.train.finetune import (BevQueryBatch, BevSection, EarlyStopping, FinetuneConfig, LabelledWindows,
-                                budget_indices, draw_queries, finetune_overrides, load_finetune_config, run_finetune)
+from uno.loading.checkpoint import load_checkpoint, save_checkpoint
+from uno.loading.build import build_model
+from uno.loading.checkpoint import rng_state
+from uno.loading.config import load_config
+from uno.data.labelled import LabelledWindows, budget_indices
+from uno.loading.finetune_config import BevSection, FinetuneConfig, load_finetune_config
+from uno.train.bev.batch import BevQueryBatch, draw_queries
+from uno.train.bev.early_stopping import EarlyStopping
+from uno.train.bev.loop import finetune_overrides, run_finetune
 from uno.train.trainer import Trainer, seed_everything
 
 from conftest import AV2_SAMPLE, needs_av2_sample
@@ -188,7 +191,7 @@ def test_shipped_weights_are_a_starting_point_for_fine_tuning():
     from safetensors.torch import load_file
 
     from uno.model.weights import resolve
-    from uno.train.finetune import default_config_name, pretrained_uno
+    from uno.train.bev.loop import default_config_name, pretrained_uno
 
     assert default_config_name("uno_small", None) == "small"
     uno = pretrained_uno("uno_small", load_finetune_config("small"))
@@ -224,9 +227,16 @@ def test_a_log_without_annotations_asked_for_labels(tmp_path):
         LabelledWindows(data, [0], group, 3.0, 40.0)
 
 
-def test_results_report_collects_runs_into_tables_and_the_figure(tmp_path):
-    from uno.jobs.bev_results import main
+def study(*argv):
+    """``uno bev-study ARGV`` without the command line's error handling: the job's exceptions come through."""
+    from uno.cli import parser
+    from uno.jobs.bev_results import run_bev_study
 
+    return run_bev_study(parser().parse_args(["bev-study", *argv]))
+
+
+def test_results_report_collects_runs_into_tables_and_the_figure(tmp_path):
+    from uno.cli import main
     from uno.eval.bev_metrics import BevMetrics
 
     def per_window(sharp):  # four windows of 50 points, scores 'sharp' towards the labels
@@ -249,7 +259,7 @@ def test_results_report_collects_runs_into_tables_and_the_figure(tmp_path):
             fake(tmp_path / "runs" / method / name, frames, base + frames / 10_000, sharp if name == "10" else None)
     fake(tmp_path / "runs" / "uno_frozen" / "100", 100, 0.4)
     fake(tmp_path / "runs" / "ablation" / "fsr", 100, 0.2)
-    main(["report", "--out", str(tmp_path)])
+    study("report", "--out", str(tmp_path))
     result = json.loads((tmp_path / "bev_results.json").read_text())
     assert [r["frames"] for r in result["fig3"]["UnO"]] == [1, 10, 1400]
     assert result["table2_bev"] == {
@@ -263,11 +273,11 @@ def test_results_report_collects_runs_into_tables_and_the_figure(tmp_path):
     assert "| ImplicitO | 1 | 10.0 | - | 5.0 |" in md and "| UnO | 10 | 30.1 | - |" in md
     assert (tmp_path / "fig3_bev_map.png").stat().st_size > 10_000
     with pytest.raises(FileNotFoundError, match="pretrain uno"):
-        main(["finetune", "uno", "--out", str(tmp_path)])
+        study("finetune", "uno", "--out", str(tmp_path))
     with pytest.raises(FileNotFoundError, match="pretrain dr"):  # one pre-training's ablation run alone
-        main(["ablation", "dr", "--out", str(tmp_path)])
-    with pytest.raises(SystemExit):
-        main(["ablation", "uno_frozen", "--out", str(tmp_path)])
+        study("ablation", "dr", "--out", str(tmp_path))
+    with pytest.raises(SystemExit, match="2"):
+        main(["bev-study", "ablation", "uno_frozen", "--out", str(tmp_path)])
 
 
 def test_a_weights_file_can_be_the_pretraining(tmp_path):
@@ -298,10 +308,10 @@ def test_results_next_walks_the_plan_in_order(tmp_path, monkeypatch):
                                    "rng": rng_state(), "config": {}})
 
     monkeypatch.setattr(bev_results, "run_stage", fake_stage)
-    bev_results.main(["next", "--out", str(tmp_path)])
+    study("next", "--out", str(tmp_path))
     # Every world model trains with the trainer (resumable), so one call walks on until a stage stays
     # unfinished: here the fake finetune stage, which writes no evaluation.
     assert ran == [("pretrain", "uno"), ("pretrain", "unbalanced"), ("pretrain", "fsr"), ("pretrain", "dr"),
                    ("finetune", "uno")]
-    bev_results.main(["next", "--out", str(tmp_path)])
+    study("next", "--out", str(tmp_path))
     assert ran[5:] == [("finetune", "uno")]  # done stages are skipped; the unfinished one runs again

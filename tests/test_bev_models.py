@@ -25,7 +25,11 @@ def test_bev_uno_starts_as_uno_at_z_psi_with_a_copy_per_class():
     for p in uno.decoder.logit.parameters():  # a non-trivial pre-trained output layer
         p.data.normal_(generator=gen)
     points, batch, q = _window(gen)
-    bev = BevUnO.from_uno(uno, classes=3, psi_init=1.25).eval()
+    bev = BevUnO.from_uno(uno, classes=3, psi_init=1.25).double().eval()
+    # float64 (the float32 weights exactly): the class logits come from a matrix product of 3 columns,
+    # UnO's from one of 1, which a BLAS may sum in another order; float64 keeps that rounding near
+    # 1e-15, far inside the tolerance, on any CPU and BLAS.
+    uno, points, q = uno.double(), points.double(), q.double()
     with torch.no_grad():
         z = uno.encode(points, batch, 1)
         want = uno.decode(z, torch.cat([q[..., :2], torch.full_like(q[..., :1], 1.25), q[..., 2:]], -1))

@@ -38,7 +38,7 @@ def test_train_rejects_a_bad_override_before_training(tmp_path, capsys):
 def test_train_writes_checkpoint_and_logs_then_resumes(tmp_path, capsys):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    from uno.train import load_checkpoint
+    from uno.loading.checkpoint import load_checkpoint
 
     tiny = ["optim.warmup_steps=1", "loss.n_pos=256", "loss.n_neg=256", "data.options.logs=1",
             "data.batch_size=1", "run.progress=false", "run.log_every=1"]
@@ -56,6 +56,9 @@ def test_train_writes_checkpoint_and_logs_then_resumes(tmp_path, capsys):
         assert len(acc.Scalars(tag)) == 3, tag
 
 
+# About 260 s on 2 cores: half in the point cloud scores (uno.jobs.demo decodes every held-out ray of 8
+# windows through both models), a quarter in the pictures; the job fixes those sizes, not the test.
+@pytest.mark.slow
 def test_demo_writes_checkpoint_logs_pictures_and_score(tmp_path, capsys):
     import json
 

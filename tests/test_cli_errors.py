@@ -4,6 +4,7 @@ usage error and 1 for a failure; ``--debug`` or ``UNO_DEBUG=1`` adds the traceba
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -41,7 +42,7 @@ CASES = [
     (["demo", "loss.n_poss=3"], 2, "uno demo", "unknown keys ['n_poss']"),
     (["demo", "--steps", "many"], 2, "uno demo", "invalid int value: 'many'"),
     (["demo", "--reference", "{weights}", "--no-reference"], 2, "uno demo", "exclude each other"),
-    (["eval", "--checkpoint", "{missing}"], 2, "uno eval", "does not exist"),
+    (["eval", "--checkpoint", "{missing}"], 2, "uno eval", "is neither a file nor the name of shipped weights"),
     (["eval", "--checkpoint", "{corrupt}"], 1, "uno eval", "is truncated or corrupt"),
     (["eval", "--checkpoint", "{weights}", "--renderer", "huge"], 2, "uno eval", "invalid choice: 'huge'"),
     (["finetune", "--labels", "10"], 2, "uno finetune", "the following arguments are required: --out"),
@@ -52,7 +53,11 @@ CASES = [
     (["eval-bev", "--checkpoint", "{missing}"], 2, "uno eval-bev", "does not exist"),
     (["eval-bev", "--checkpoint", "{corrupt}"], 1, "uno eval-bev", "is truncated or corrupt"),
     (["eval-recall", "--checkpoint", "{missing}"], 2, "uno eval-recall", "must be NAME=PATH"),
-    (["eval-recall", "--checkpoint", "UnO={missing}"], 2, "uno eval-recall", "does not exist"),
+    (["eval-recall", "--checkpoint", "UnO={missing}"], 2, "uno eval-recall",
+     "is neither a file nor the name of shipped weights"),
+    (["bev-study", "pretrain", "--out", "{root}/b"], 2, "uno bev-study", "pretrain needs a method: one of"),
+    (["bev-study", "ablation", "nope", "--out", "{root}/b"], 2, "uno bev-study", "ablation's method must be one of"),
+    (["bev-study", "later", "--out", "{root}/b"], 2, "uno bev-study", "invalid choice: 'later'"),
     (["forecast", "--checkpoint", "{missing}"], 2, "uno forecast", "is neither a file nor the name of shipped weights"),
     (["forecast", "--checkpoint", "nonesuch"], 2, "uno forecast", "is neither a file nor the name of shipped weights"),
     (["forecast", "--checkpoint", "{corrupt}"], 1, "uno forecast", "is truncated or corrupt"),
@@ -110,7 +115,7 @@ def test_debug_shows_the_traceback_before_the_line(files, capsys):
 
 def test_the_installed_command_exits_with_the_status_and_honours_uno_debug(files):
     env = {k: v for k, v in os.environ.items() if k != "UNO_DEBUG"}
-    command = [sys.executable, "-m", "uno.cli", "export", "--checkpoint", files["corrupt"]]
+    command = [str(Path(sys.executable).with_name("uno")), "export", "--checkpoint", files["corrupt"]]
     plain = subprocess.run(command, capture_output=True, text=True, env=env, timeout=300)
     assert plain.returncode == 1 and plain.stderr.count("\n") == 1 and "Traceback" not in plain.stderr
     debug = subprocess.run(command, capture_output=True, text=True, env={**env, "UNO_DEBUG": "1"}, timeout=300)

@@ -215,12 +215,12 @@ def test_log_too_short_for_the_window_says_so(tmp_path):
 
 
 def test_pseudo_label_command_on_a_single_sweep_log_says_it_is_too_short(tmp_path, capsys):
-    from uno.viz.pseudo_labels import main as pseudo_labels_main
+    from test_data_commands import tool
 
     dst = _copy_log(tmp_path)
     sorted((dst / "sensors" / "lidar").glob("*.feather"))[1].unlink()
     with pytest.warns(UserWarning, match="too short"), pytest.raises(SystemExit):
-        pseudo_labels_main(["--root", str(tmp_path), "--out", str(tmp_path / "y.png"), "--n", "10"])
+        tool("plot_pseudo_labels").main(["--root", str(tmp_path), "--out", str(tmp_path / "y.png"), "--n", "10"])
     err = capsys.readouterr().err
     assert f"log {LOG.name} (av2) is too short for the window (history 1 at 0.1 s, horizon 0.1 s)" in err
     assert "its 1 sweep span 0.00 s, the window needs 0.10 s" in err

@@ -7,7 +7,9 @@ import numpy as np
 from uno.data import SyntheticConfig, SyntheticWorld
 from uno.data.av2 import AV2_CATEGORIES, Av2Dataset, load_av2_log
 from uno.data.synthetic.agents import CLASS_NAMES
-from uno.data.synthetic.export import AV2_CATEGORY, main, write_av2_log
+from uno.data.synthetic.export import AV2_CATEGORY, write_av2_log
+
+from test_data_commands import tool
 
 
 def test_written_log_reads_back_as_the_synthetic_log(tmp_path):
@@ -38,6 +40,6 @@ def test_written_log_reads_back_as_the_synthetic_log(tmp_path):
 
 
 def test_command_writes_logs_that_make_windows(tmp_path):
-    main(["--out", str(tmp_path), "--preset", "small", "--logs", "1"])
+    tool("export_synthetic").main(["--out", str(tmp_path), "--preset", "small", "--logs", "1"])
     ds = Av2Dataset(tmp_path, SyntheticConfig.preset("small").window)
     assert len(ds) > 0 and len(ds[0]["rays_point"]) > 1000

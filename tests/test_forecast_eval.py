@@ -13,7 +13,8 @@ import torch
 
 from uno.cli import main
 from uno.eval import forecast
-from uno.train import build_trainer, load_config
+from uno.loading.config import load_config
+from uno.train.build import build_trainer
 
 from conftest import AV2_SAMPLE, needs_av2_sample
 

@@ -1,8 +1,9 @@
 """The layers of ``uno`` stack one way: every import in the package's source (ast, function bodies
-included) points down, and ``uno`` uses only ``uno_ext``'s public names.
+included) points down, ``uno`` uses only ``uno_ext``'s public names, no module imports itself back through
+others, and what evaluates or serves a trained model never imports the trainer.
 
-    uno_ext <- uno.data <- uno.model <- uno.train / uno.eval / uno.viz <- uno.forecaster <- uno.jobs
-            <- uno.cli <- uno (the package's face)
+    uno_ext <- uno.registry <- uno.data <- uno.model <- uno.loading <- uno.train / uno.eval / uno.viz
+            <- uno.forecaster <- uno.jobs <- uno.cli <- uno (the package's face)
 
 ``uno.train``, ``uno.eval`` and ``uno.viz`` are siblings: none imports another.
 """
@@ -15,11 +16,11 @@ import pytest
 import uno
 import uno_ext
 
-RANK = {"configs": 0, "checkpoints": 0, "data": 1, "model": 2, "train": 3, "eval": 3, "viz": 3, "forecaster": 4, "jobs": 5,
-        "cli": 6}
+RANK = {"configs": 0, "checkpoints": 0, "registry": 0, "data": 1, "model": 2, "loading": 3, "train": 4, "eval": 4,
+        "viz": 4, "forecaster": 5, "jobs": 6, "cli": 7}
 """Rank of each part of ``uno`` (a subpackage or a top-level module); an import must point to a lower rank
 or stay inside its own part."""
-FACE = 7  # uno/__init__.py: nothing inside the package imports it
+FACE = 8  # uno/__init__.py: nothing inside the package imports it
 
 
 def module_name(path: Path, root: Path, package: str) -> str:
@@ -88,6 +89,96 @@ def test_every_import_in_uno_points_down_and_uses_public_uno_ext_names():
              if (p.is_dir() and (p / "__init__.py").exists()) or (p.suffix == ".py" and p.stem != "__init__")}
     assert parts <= set(RANK), f"parts of uno without a rank: {sorted(parts - set(RANK))}"
     assert arrows_back_up(root) == []
+
+
+TRAINER_FREE = ("uno.eval", "uno.forecaster", "uno.jobs.benchmark", "uno.jobs.common", "uno.jobs.eval_bev",
+                "uno.jobs.export", "uno.jobs.forecast", "uno.jobs.recall", "uno.jobs.weights")
+"""What evaluates or serves a trained model: none of it may reach ``uno.train``, directly or through others.
+(``uno eval --train-baselines`` trains in ``uno.jobs.world_models``, then calls the benchmark.)"""
+
+
+def import_graph(root: Path, package: str = "uno") -> dict:
+    """{module: {modules of ``package`` it imports}}: ``from a import b`` is an edge to ``a.b`` when that is a
+    module or package, else to ``a``."""
+    modules = {module_name(p, root, package): p for p in sorted(root.rglob("*.py"))}
+    graph = {}
+    for module, path in modules.items():
+        edges = set()
+        for _, name in imported_names(path.read_text(), module, path.name == "__init__.py"):
+            while name and name not in modules:
+                name = name.rpartition(".")[0]
+            if name and name != module:
+                edges.add(name)
+        graph[module] = edges
+    return graph
+
+
+def reaches(graph: dict, start: str, target_prefix: str):
+    """A path of imports from ``start`` to a module named ``target_prefix`` or inside it, or None."""
+    seen, stack = {start}, [[start]]
+    while stack:
+        path = stack.pop()
+        for nxt in sorted(graph.get(path[-1], ())):
+            if nxt == target_prefix or nxt.startswith(target_prefix + "."):
+                return path + [nxt]
+            if nxt not in seen:
+                seen.add(nxt)
+                stack.append(path + [nxt])
+    return None
+
+
+def circles(graph: dict) -> list:
+    """Every module that imports itself back through other modules, with one such circle."""
+    found = []
+    for module in sorted(graph):
+        for nxt in sorted(graph[module]):
+            back = reaches(graph, nxt, module) if nxt != module else None
+            if back and back[-1] == module:
+                found.append(" -> ".join([module] + back))
+                break
+    return found
+
+
+def test_no_module_imports_itself_back():
+    assert circles(import_graph(Path(uno.__file__).parent)) == []
+
+
+def test_evaluation_and_the_api_never_reach_the_trainer():
+    graph = import_graph(Path(uno.__file__).parent)
+    starts = [m for m in graph if any(m == t or m.startswith(t + ".") for t in TRAINER_FREE)]
+    assert len(starts) > len(TRAINER_FREE)  # the eval package's modules are in
+    assert [" -> ".join(p) for p in (reaches(graph, m, "uno.train") for m in starts) if p] == []
+
+
+def test_the_graph_walkers_find_circles_and_paths(tmp_path):
+    files = {"a.py": "from uno import b\n", "b.py": "def f():\n    from uno.c import x\n",
+             "c.py": "import uno.a\n", "d.py": "from uno.e import y\n", "e.py": "", "train/__init__.py": "",
+             "train/t.py": "", "f.py": "from uno.d import g\nfrom uno.train.t import h\n"}
+    for name, text in files.items():
+        (tmp_path / "uno" / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / "uno" / name).write_text(text)
+    graph = import_graph(tmp_path / "uno")
+    assert [c.split(" -> ")[0] for c in circles(graph)] == ["uno.a", "uno.b", "uno.c"]
+    assert reaches(graph, "uno.f", "uno.train") == ["uno.f", "uno.train.t"]
+    assert reaches(graph, "uno.d", "uno.train") is None
+
+
+def test_imports_are_absolute_and_at_the_top():
+    """One import style: ``from uno.x import y``, never relative; a ``uno`` import inside a function only in the
+    command line (each verb loads its job when it runs) and the package's face (``uno.Forecaster`` on use)."""
+    root = Path(uno.__file__).parent
+    relative, inside = [], []
+    for path in sorted(root.rglob("*.py")):
+        tree = ast.parse(path.read_text())
+        relative += [f"{path.relative_to(root)}:{n.lineno}" for n in ast.walk(tree)
+                     if isinstance(n, ast.ImportFrom) and n.level]
+        if path.relative_to(root).as_posix() in ("cli.py", "__init__.py"):
+            continue
+        for fn in ast.walk(tree):
+            if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                inside += [f"{path.relative_to(root)}:{n.lineno}" for n in ast.walk(fn)
+                           if isinstance(n, ast.ImportFrom) and (n.module or "").split(".")[0] == "uno"]
+    assert relative == [] and inside == []
 
 
 def test_uno_ext_never_imports_uno():

@@ -54,7 +54,7 @@ def test_paper_parameter_counts_match_the_paper():
 
 
 def test_summary_prints_counts(capsys):
-    counts = summary.main(["--preset", "paper"])
+    counts = summary.print_summary("paper")
     out = capsys.readouterr().out
     assert f"{counts['total']:,d}" in out and f"{counts['decoder']:,d}" in out
     assert "dynamic_kernels" in out and "msda_heads" in out

@@ -172,7 +172,9 @@ def test_4docc_free_cloud_matches_by_the_reference_angles(gen):
         return torch.stack([torch.atan2(v[:, 0], v[:, 1]), torch.atan2(v[:, 2], v[:, 1])], 1)
 
     gv, pv = gt - origin, pred - origin
-    match = torch.cdist(angles(gv), angles(pv)).argmin(dim=1)
+    # Direct differences, not cdist's matrix-product path (|a|^2 + |b|^2 - 2ab cancels), which could pick
+    # another of two near neighbours than an exact search does.
+    match = torch.cdist(angles(gv), angles(pv), compute_mode="donot_use_mm_for_euclid_dist").argmin(dim=1)
     gt_u = gv / gv.norm(dim=1, keepdim=True)
     lo = torch.tensor(pm.NEAR_FIELD[:3], dtype=torch.float64)
     hi = torch.tensor(pm.NEAR_FIELD[3:], dtype=torch.float64)

@@ -7,7 +7,7 @@ import torch
 
 from uno.data.windows import EVAL_HORIZONS_S
 from uno.model.renderer import RendererConfig, logits_along_rays, ray_objective
-from uno.train import load_config
+from uno.loading.config import load_config
 from uno.train.build import build_trainer
 
 TINY = ["optim.total_steps=2", "optim.warmup_steps=0", "data.options.logs=1", "data.num_workers=0",
@@ -39,7 +39,8 @@ def test_the_batch_holds_future_rays_of_each_horizons_sweep(trainer):
     future = sample["rays_sweep"] >= 1
     o, p, t = sample["rays_origin"][future], sample["rays_point"][future], sample["rays_time"][future]
     returns = origins + directions * labels["depth"][0][:, None]
-    gap = (torch.cdist(torch.cat([origins, returns], 1).double(), torch.cat([o, p], 1).double())).min(1)
+    gap = torch.cdist(torch.cat([origins, returns], 1).double(), torch.cat([o, p], 1).double(),
+                      compute_mode="donot_use_mm_for_euclid_dist").min(1)  # direct differences: no BLAS path
     assert gap.values.max() < 1e-3
     assert torch.allclose(times, t[gap.indices], atol=1e-6)
     # rays_per_sweep rays from the sweep nearest each horizon.
@@ -81,7 +82,7 @@ def test_uno_train_trains_and_resumes_a_ray_objective_world_model(trainer):
 
 def test_the_bev_runs_pretrain_stage_trains_fsr_with_the_trainer(tmp_path):
     from uno.jobs.bev_results import pretrain
-    from uno.train.checkpoint import load_checkpoint
+    from uno.loading.checkpoint import load_checkpoint
 
     path = pretrain("fsr", tmp_path, "small", ["optim.total_steps=1", "optim.warmup_steps=0", "data.options.logs=1",
                                               "data.num_workers=0", "run.progress=false"], None)

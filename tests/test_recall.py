@@ -239,14 +239,23 @@ def test_grid_that_does_not_fit_says_how_much_it_needs():
                           R.RecallConfig(grid=EvalGrid(extent=40000.0, voxel=0.2)))
 
 
+def cell_of(grid, xyz):
+    """Flat cell index [N] of points [N, 3] (-1 outside the grid), exactly: the queries are cell centres, half a
+    cell from every face, so the floor of (x - lower) / voxel in float64 is the cell on any CPU."""
+    nx, ny, nz = grid.shape
+    index = torch.floor((xyz.double() - torch.tensor(grid.lower, dtype=torch.float64)) / grid.voxel).long()
+    ix, iy, iz = index.unbind(1)
+    inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny) & (iz >= 0) & (iz < nz)
+    return torch.where(inside, (iz * ny + iy) * nx + ix, -1)
+
+
 def test_evaluate_recall_oracle_and_inverse_predictors():
     cfg = R.RecallConfig(times=(0.0, 0.6), grid=SMALL)
     data = Windows([hand_window(boxes_at=(0.0, 0.6)), hand_window(boxes_at=(0.6,))])
 
     def oracle(sample):
         flat, _ = R.box_cells(SMALL, sample["boxes"][:, [0, 1, 2, 3, 4, 5, 6, 8]])
-        inside = SMALL.centres(flat)
-        return lambda q: (torch.cdist(q[:, :3], inside).min(1).values < 1e-4).float()
+        return lambda q: torch.isin(cell_of(SMALL, q[:, :3]), flat).float()
 
     results = R.evaluate_recall({"oracle": oracle, "inverse": lambda s: (lambda q: 1 - oracle(s)(q))},
                                 data, [0, 1], ["car", "pedestrian"], cfg)

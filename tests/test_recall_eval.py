@@ -10,7 +10,8 @@ import torch
 
 from uno.cli import main
 from uno.model.occ4d import Occ4D, Occ4DConfig
-from uno.train import build_trainer, load_config
+from uno.loading.config import load_config
+from uno.train.build import build_trainer
 
 from conftest import AV2_SAMPLE, needs_av2_sample
 
@@ -130,7 +131,7 @@ def test_a_square_outside_the_model_region_names_extent():
 def test_the_trainer_minimises_the_models_own_objective(tmp_path):
     """With a model that has a training_objective, a trainer step's loss is that objective (the L1
     depth error of the rendered rays), not UnO's BCE."""
-    from uno.train.config import TrainConfig, from_dict
+    from uno.loading.config import TrainConfig, from_dict
     from uno.train.occ4d_batch import RenderRayBatch
     from uno.train.trainer import Trainer, mix_seed
 

@@ -6,9 +6,10 @@ import math
 import pytest
 import torch
 
-from uno.train import (CheckpointError, load_checkpoint, load_config, lr_at, make_optimizer,
-                       make_scheduler, occupancy_bce, class_hits, preset_names, save_checkpoint)
-from uno.train.config import OptimSection
+from uno.loading.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from uno.loading.config import load_config, preset_names
+from uno.train import class_hits, lr_at, make_optimizer, make_scheduler, occupancy_bce
+from uno.loading.config import OptimSection
 
 from _train_standin import make_trainer, tiny_config
 
@@ -227,7 +228,7 @@ def test_resume_with_another_batch_is_refused(checkpoint_file):
 def test_replace_nested_descends_into_dataclasses():
     from dataclasses import dataclass, field
 
-    from uno.train.build import replace_nested
+    from uno.registry import replace_nested
 
     @dataclass
     class Inner:
@@ -246,7 +247,8 @@ def test_replace_nested_descends_into_dataclasses():
 
 
 def test_load_model_rebuilds_the_checkpointed_model(tmp_path, gen):
-    from uno.train import build_model, load_model
+    from uno.loading.build import build_model
+    from uno.loading.models import load_model
 
     cfg = load_config("small", ["model.overrides.features=16", "model.overrides.msda_heads=4"])
     model = build_model(cfg.model)
@@ -339,8 +341,9 @@ def _clip_reference(origins, points, pos_mask, roi):
 def test_pseudo_label_batch_is_the_per_window_clip_and_draw(gen, device, mode):
     """The batch clips all windows' rays at once; the result is bit for bit the per-window clip and draw."""
     from uno.data import pseudo_labels
-    from uno.train.build import RAY_KEYS, PseudoLabelBatch
-    from uno.train.config import LossSection
+    from uno.data.pseudo_labels import RAY_KEYS
+    from uno.train.build import PseudoLabelBatch
+    from uno.loading.config import LossSection
 
     roi = ((-16.0, 24.0), (-20.0, 20.0))
     loss = LossSection(mode=mode, n_pos=300, n_neg=500)

@@ -9,7 +9,8 @@ import socket
 import torch
 import torch.multiprocessing as mp
 
-from uno.train import init_distributed, load_checkpoint, shutdown_distributed
+from uno.loading.checkpoint import load_checkpoint
+from uno.train import init_distributed, shutdown_distributed
 from uno.train import trainer as trainer_module
 
 from _train_standin import make_trainer, tiny_config

@@ -11,8 +11,8 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from uno.train import load_checkpoint
-from uno.train.checkpoint import CheckpointError, CheckpointWriteError, previous_path, save_checkpoint
+from uno.loading.checkpoint import load_checkpoint
+from uno.loading.checkpoint import CheckpointError, CheckpointWriteError, previous_path, save_checkpoint
 from uno.train.distributed import DistInfo
 from uno.train.nonfinite import NonFiniteError, NonFiniteGuard
 from uno.train.trainer import Trainer, seed_everything

@@ -13,7 +13,7 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from uno.train import load_checkpoint
+from uno.loading.checkpoint import load_checkpoint
 
 from _train_standin import make_trainer, tiny_config
 
@@ -46,7 +46,9 @@ def test_resume_in_process_continues_bit_for_bit(tmp_path, uninterrupted):
 
 
 def _start_training(out_dir, sleep):
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    # The child computes with this process's thread count, so that its steps round as the uninterrupted
+    # run's did whatever the caller set (pytest-xdist workers run with one thread).
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path), "OMP_NUM_THREADS": str(torch.get_num_threads())}
     cmd = [sys.executable, str(STANDIN), str(out_dir), "--steps", str(STEPS), "--sleep", str(sleep)]
     return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 

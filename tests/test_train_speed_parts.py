@@ -55,7 +55,8 @@ def test_a_uno_training_step_reads_no_device_value(tmp_path):
     """With value checks off (as ``fit`` runs) and the fused AdamW (what the trainer picks on a GPU), a whole
     UnO step (forward, loss, backward, clipping, the non-finite guard, the update) has no op that waits for
     the device or makes a tensor from host data. Checked on the CPU, where the same Python runs."""
-    from uno.train import build_trainer, load_config
+    from uno.loading.config import load_config
+    from uno.train.build import build_trainer
     from uno.train.schedule import make_scheduler
     cfg = load_config("small", [f"run.out_dir={tmp_path}", "data.num_workers=0", "data.options.logs=1",
                                 "data.options.world.duration_s=5.0", "run.progress=false",

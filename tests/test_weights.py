@@ -12,8 +12,8 @@ from safetensors.torch import save_file
 from uno.forecaster import Forecaster
 from uno.model import ModelConfig, UnO
 from uno.model.weights import WeightsError, load_weights, read_header, save_weights
-from uno.train import TrainConfig, load_config
-from uno.train.checkpoint import rng_state, save_checkpoint
+from uno.loading.config import TrainConfig, load_config
+from uno.loading.checkpoint import rng_state, save_checkpoint
 
 WINDOW = {"history": 3, "interval_s": 0.3}
 
@@ -113,7 +113,8 @@ def test_uno_weights_converts_a_training_checkpoint_with_its_provenance(small, t
 
 def test_uno_weights_writes_a_bf16_evaluation_checkpoint_that_loads_as_the_model(small, tmp_path):
     from uno.cli import main
-    from uno.train import load_checkpoint, load_model
+    from uno.loading.checkpoint import load_checkpoint
+    from uno.loading.models import load_model
 
     cfg: TrainConfig = load_config("small")
     save_checkpoint(tmp_path / "checkpoint.pt", {"model": small.state_dict(), "optimizer": {"x": torch.ones(3)},

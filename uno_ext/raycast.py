@@ -48,7 +48,8 @@ def grid_raycast_first_hit(origins: torch.Tensor, ends: torch.Tensor, occupancy:
 
     Args:
         origins, ends: ``[R, 3]`` float32 or float64, metres.
-        occupancy: ``[nz, ny, nx]`` bool.
+        occupancy: ``[nz, ny, nx]`` bool, any strides: read in place, never copied (an
+            ``expand``-ed grid of 2^31 cells costs no memory).
         lower, voxel_size: 3 floats each, metres, (x, y, z).
 
     Returns:

@@ -14,11 +14,12 @@ WEIGHTS=${2:-python/uno/checkpoints/uno_small.safetensors}
 STEPS=${STEPS:-2500}
 WORKERS=${WORKERS:-4}
 PY=${PY:-python}
+UNO=${UNO:-uno}  # the installed command (a venv's bin/uno)
 ARGS=(--config small --out "$RUN" --resume data.batch_size=4 "data.num_workers=$WORKERS" data.options.logs=32
       "optim.total_steps=$STEPS" "optim.warmup_steps=$((STEPS / 50))" run.checkpoint_every=250 run.progress=false)
 start=$(date +%s)
 rc=0
-timeout --signal=TERM "${LIMIT:-0}" "$PY" -m uno.cli train "${ARGS[@]}" || rc=$?
+timeout --signal=TERM "${LIMIT:-0}" "$UNO" train "${ARGS[@]}" || rc=$?
 if [ "$rc" = 124 ]; then echo "training stopped at the ${LIMIT} s limit; exporting its last checkpoint"
 elif [ "$rc" != 0 ]; then exit "$rc"; fi
 wall=$(( $(date +%s) - start ))
@@ -34,7 +35,7 @@ print(f"{sum(last) / len(last):.4f} (mean of the last {len(last)} logged steps u
 PY
 )
 card=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -n 1 || true)
-"$PY" -m uno.cli weights --checkpoint "$RUN/checkpoint.pt" --out "$WEIGHTS" --bf16 \
+"$UNO" weights --checkpoint "$RUN/checkpoint.pt" --out "$WEIGHTS" --bf16 \
   --note "command=bash docs/reference/train.sh (uno train ${ARGS[*]})" \
   --note "commit=${COMMIT:-$(git rev-parse HEAD 2>/dev/null || echo unknown)}" \
   --note "card=${card:-cpu}" --note "wall_time_s=$wall" --note "final_train_loss=$final_loss"

@@ -1,7 +1,7 @@
 """The ``uno`` command: one verb per job (``VERBS``), each parsing its arguments and calling one function.
 
     uno train --config small --out runs/mine optim.total_steps=2000 loss.n_pos=8192
-    torchrun --nproc_per_node 8 -m uno.cli train --config paper --resume
+    torchrun --nproc_per_node 8 --no-python uno train --config paper --resume
     uno demo --out runs/demo
     uno eval --checkpoint runs/demo/checkpoint.pt
     uno finetune --checkpoint runs/demo/checkpoint.pt --labels 100 --out runs/bev
@@ -24,6 +24,10 @@ import sys
 import traceback
 from pathlib import Path
 from typing import Callable, Dict, Optional, Sequence
+
+from uno.loading.registries import BEV_HEADS
+from uno.model.config import PRESETS as MODEL_PRESETS
+from uno.model.renderer import PRESETS as RENDERER_PRESETS
 
 
 class UsageError(ValueError):
@@ -55,7 +59,7 @@ def _checkpoint(name_or_path: str) -> Path:
 
 def _config(name_or_path: str, overrides: Sequence[str]):
     """The training config, any problem with it a usage error."""
-    from uno.train import load_config
+    from uno.loading.config import load_config
 
     try:
         return load_config(name_or_path, overrides)
@@ -64,6 +68,8 @@ def _config(name_or_path: str, overrides: Sequence[str]):
 
 
 # ----------------------------------------------------------------------------------------------- verbs
+# Each verb imports its job inside its function: the jobs are heavy (matplotlib, TensorBoard, SciPy, the
+# evaluation code) and one run needs one of them.
 
 def _train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default="small", help="a shipped config name (paper, small) or a YAML path")
@@ -74,7 +80,8 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
 
 def train(args: argparse.Namespace) -> None:
     """Trains a config on this process, or on every process torchrun started."""
-    from uno.train import build_trainer, init_distributed, shutdown_distributed
+    from uno.train.build import build_trainer
+    from uno.train.distributed import init_distributed, shutdown_distributed
 
     cfg = _config(args.config, list(args.overrides) + ([f"run.out_dir={args.out}"] if args.out else []))
     info = init_distributed(cfg.run.device)
@@ -118,10 +125,11 @@ BASELINE_FLAGS = {"unbalanced": "Unbalanced UnO", "free-space": "Free-Space-Rend
 
 
 def _eval_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", required=True, help="a UnO training checkpoint (uno train / uno demo)")
+    p.add_argument("--checkpoint", required=True, help="the UnO to score: a training checkpoint, a .safetensors "
+                                                       "weights file or the name of shipped weights (uno_small)")
     p.add_argument("--out", default="runs/eval", help="output folder; a run into the same folder reuses its "
                    "saved oracle depths, renderers and scored windows")
-    p.add_argument("--renderer", choices=("paper", "small"), help="renderer preset (default: the model's)")
+    p.add_argument("--renderer", choices=sorted(RENDERER_PRESETS), help="renderer preset (default: the model's)")
     p.add_argument("--renderer-steps", type=int, help="most renderer steps (default: the preset's; early "
                                                        "stopping on held-out training windows picks the step)")
     p.add_argument("--renderer-minutes", type=float, help="stop the renderers' training after this many minutes "
@@ -156,9 +164,9 @@ def evaluate(args: argparse.Namespace) -> None:
     """Point cloud forecasting benchmark: renderer, baselines, paper-shaped tables (uno.jobs.benchmark)."""
     from uno.eval.forecast import CHALLENGE_RAY_STRIDE
     from uno.eval.pointcloud_metrics import MODES
-    from uno.jobs.benchmark import run_benchmark
+    from uno.jobs.world_models import run_eval
 
-    _existing(args.checkpoint, "checkpoint")
+    _checkpoint(args.checkpoint)
     for flag in ("unbalanced", "free_space", "depth_rendering", "eval_root"):
         if getattr(args, flag):
             _existing(getattr(args, flag), flag.replace("_", "-"))
@@ -169,13 +177,12 @@ def evaluate(args: argparse.Namespace) -> None:
         raise UsageError(f"argument '--rays': 'challenge' already scores every {CHALLENGE_RAY_STRIDE}th ray of "
                          "each sweep; drop --ray-stride")
     ray_stride = CHALLENGE_RAY_STRIDE if args.rays == "challenge" else args.ray_stride
-    run_benchmark(args.checkpoint, args.out, args.overrides, renderer=args.renderer,
-                  renderer_steps=args.renderer_steps, windows=args.windows, ray_stride=ray_stride,
-                  modes=MODES if args.mode == "both" else (args.mode,), baseline_checkpoints=given,
-                  train_baselines=args.train_baselines, train_only=[BASELINE_FLAGS[n] for n in args.train_only],
-                  eval_root=args.eval_root,
-                  held_out_seed=args.held_out_seed, horizons=horizons, only=args.only,
-                  renderer_minutes=args.renderer_minutes)
+    run_eval(args.checkpoint, args.out, args.overrides, baseline_checkpoints=given,
+             train_baselines=args.train_baselines, train_only=[BASELINE_FLAGS[n] for n in args.train_only],
+             renderer=args.renderer, renderer_steps=args.renderer_steps, windows=args.windows, ray_stride=ray_stride,
+             modes=MODES if args.mode == "both" else (args.mode,), eval_root=args.eval_root,
+             held_out_seed=args.held_out_seed, horizons=horizons, only=args.only,
+             renderer_minutes=args.renderer_minutes)
 
 
 def _finetune_arguments(p: argparse.ArgumentParser) -> None:
@@ -184,7 +191,7 @@ def _finetune_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--labels", required=True, help="label budget: number of labelled frames, or 'all'")
     p.add_argument("--out", required=True, help="output folder (sets run.out_dir)")
     p.add_argument("--frozen", action="store_true", help="freeze the LiDAR encoder (the paper's 'UnO frozen')")
-    p.add_argument("--head", choices=("bev", "implicito", "mp3"), help="bev (UnO + psi, default), implicito, mp3")
+    p.add_argument("--head", choices=BEV_HEADS.names(), help="bev (UnO + psi, default), implicito, mp3")
     p.add_argument("--config", help="fine-tuning config name (small, paper) or YAML path (default: the "
                                     "checkpoint's model preset)")
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt if it exists")
@@ -193,8 +200,8 @@ def _finetune_arguments(p: argparse.ArgumentParser) -> None:
 
 def finetune(args: argparse.Namespace) -> None:
     """BEV semantic occupancy: fine-tunes UnO (or trains ImplicitO / MP3) on a label budget."""
-    from uno.train import init_distributed, shutdown_distributed
-    from uno.train.finetune import finetune_overrides, run_finetune
+    from uno.train.bev import finetune_overrides, run_finetune
+    from uno.train.distributed import init_distributed, shutdown_distributed
 
     if args.checkpoint:
         _checkpoint(args.checkpoint)
@@ -230,9 +237,41 @@ def eval_bev(args: argparse.Namespace) -> None:
                  window_stride=args.window_stride, eval_root=args.eval_root)
 
 
+def _bev_study_arguments(p: argparse.ArgumentParser) -> None:
+    from uno.jobs.bev_results import BUDGETS
+
+    p.add_argument("stage", choices=("next", "pretrain", "finetune", "ablation", "report"))
+    p.add_argument("method", nargs="?", help="pretrain: uno | unbalanced | fsr | dr; finetune: uno | "
+                                             "uno_frozen | implicito | mp3; ablation (optional): one "
+                                             "pre-training procedure")
+    p.add_argument("--out", required=True, help="results folder")
+    p.add_argument("--pretrain-config", default="small", help="world-model config of `uno train` (pretrain)")
+    p.add_argument("--pretrain-override", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--config", default=None, help="fine-tuning config (default: the world model's preset)")
+    p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE", help="fine-tuning override")
+    p.add_argument("--budgets", default=",".join(BUDGETS), help="comma-separated label budgets (finetune)")
+    p.add_argument("--grid", default=None, help="evaluation grid (default: the config's bev.eval_grid)")
+    p.add_argument("--windows", type=int, default=None, help="held-out windows evaluated (default: all at stride)")
+    p.add_argument("--window-stride", type=int, default=5, help="evaluate every n-th held-out window")
+    p.add_argument("--minutes", type=float, default=None, help="pause cleanly after this many minutes")
+
+
+def bev_study(args: argparse.Namespace) -> None:
+    """Fig. 3 and Table 2's BEV columns in resumable stages (uno.jobs.bev_results)."""
+    from uno.jobs.bev_results import FINETUNE, PRETRAIN, run_bev_study
+
+    choices = {"pretrain": PRETRAIN, "finetune": FINETUNE}.get(args.stage)
+    if choices is not None and args.method not in choices:
+        raise UsageError(f"{args.stage} needs a method: one of {sorted(choices)}")
+    if args.stage == "ablation" and args.method is not None and args.method not in PRETRAIN:
+        raise UsageError(f"ablation's method must be one of {sorted(PRETRAIN)}, got {args.method!r}")
+    run_bev_study(args)
+
+
 def _eval_recall_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", action="append", required=True, metavar="NAME=PATH",
-                   help="a named world model checkpoint (UnO, Unbalanced UnO, ..., 4D-Occ); repeat")
+                   help="a named world model (UnO, Unbalanced UnO, ..., 4D-Occ): a training checkpoint, a "
+                        ".safetensors weights file or a shipped name; repeat")
     p.add_argument("--out", default="runs/eval_recall", help="output folder")
     p.add_argument("--windows", type=int, help="quick option: this many of the non-overlapping held-out windows "
                                                "(default: all of them)")
@@ -250,15 +289,15 @@ def _eval_recall_arguments(p: argparse.ArgumentParser) -> None:
 def eval_recall(args: argparse.Namespace) -> None:
     """Geometric 4D occupancy: recall at precision 0.7 per class (uno.jobs.recall)."""
     from uno.eval.recall import RecallConfig
-    from uno.jobs.recall import run_recall
     from uno.eval.visibility import EvalGrid
+    from uno.jobs.recall import run_recall
 
     named = {}
     for item in args.checkpoint:
         name, sep, path = item.rpartition("=")
         if not sep or not name:
             raise UsageError(f"argument '--checkpoint' must be NAME=PATH, got {item!r}")
-        _existing(path, "checkpoint")
+        _checkpoint(path)
         named[name] = path
     if args.eval_root:
         _existing(args.eval_root, "eval-root")
@@ -328,7 +367,8 @@ def export(args: argparse.Namespace) -> None:
 
 
 def _weights_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", required=True, help="a training checkpoint (uno train / uno demo)")
+    p.add_argument("--checkpoint", required=True, help="a training checkpoint, a .safetensors weights file or the "
+                                                       "name of shipped weights")
     p.add_argument("--out", required=True, help="output .safetensors file (a .txt with its provenance beside it), or "
                                                 ".pt: an evaluation checkpoint (weights, config, no optimizer)")
     p.add_argument("--bf16", action="store_true", help="store floating-point weights in bfloat16 (half the size)")
@@ -340,7 +380,7 @@ def weights(args: argparse.Namespace) -> None:
     """A training checkpoint -> a weights-only safetensors file and its provenance text (uno.jobs.weights)."""
     from uno.jobs.weights import export_weights, slim_checkpoint
 
-    _existing(args.checkpoint, "checkpoint")
+    _checkpoint(args.checkpoint)
     if args.out.endswith(".pt"):
         if args.note:
             raise UsageError("argument '--note' is for .safetensors weights; an evaluation checkpoint (.pt) has none")
@@ -358,7 +398,7 @@ def weights(args: argparse.Namespace) -> None:
 
 
 def _info_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="paper", choices=("paper", "small"),
+    p.add_argument("--preset", default="paper", choices=sorted(MODEL_PRESETS),
                    help="model preset whose parameters to count")
 
 
@@ -377,7 +417,7 @@ def info(args: argparse.Namespace) -> None:
     print("native ops (torch.ops.uno) and the devices they have kernels for:")
     for op, devices in build["ops"].items():
         print(f"  {op:28s} {', '.join(devices) or '-'}")
-    summary.main(["--preset", args.preset])
+    summary.print_summary(args.preset)
 
 
 def _floats(text: str):
@@ -404,6 +444,8 @@ VERBS: Dict[str, Verb] = {
                      finetune),
     "eval-bev": Verb("BEV semantic occupancy mAP / Soft-IoU of a uno finetune checkpoint", _eval_bev_arguments,
                      eval_bev),
+    "bev-study": Verb("Fig. 3 and Table 2's BEV columns: pre-train, fine-tune, report (resumable stages)",
+                      _bev_study_arguments, bev_study),
     "eval-recall": Verb("geometric 4D occupancy: recall at precision 0.7 per class", _eval_recall_arguments,
                         eval_recall),
     "forecast": Verb("BEV occupancy and point cloud forecasts of a trained model on your logs",
@@ -454,7 +496,3 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
         hint = "" if debug or isinstance(e, UsageError) else " (--debug shows the traceback)"
         print(f"{prog}: error: {message}{hint}", file=sys.stderr)
         raise SystemExit(2 if isinstance(e, UsageError) else 1) from None
-
-
-if __name__ == "__main__":
-    main()

@@ -21,7 +21,9 @@ import numpy as np
 import torch
 
 import uno_ext
+from uno.loading.models import load_world_model
 from uno.model.renderer import RendererConfig, RenderHead, in_roi, logits_along_rays, render_rays
+from uno.model.weights import preset_of
 
 Roi = Tuple[Tuple[float, float], Tuple[float, float]]
 HEIGHT_STEP = 0.5  # m between the heights a BEV cell's maximum is taken over
@@ -130,20 +132,9 @@ class Forecaster:
     def from_checkpoint(cls, path: Union[str, Path], device: Union[str, torch.device] = "cpu") -> "Forecaster":
         """A ``.safetensors`` weights file (``uno.model.weights``; a bare name is one shipped in
         ``uno/checkpoints/``) or a training checkpoint (``uno train``, ``uno demo``; read with
-        ``weights_only=True``). Neither unpickles code."""
-        from uno.model.weights import load_weights, resolve
-
-        path = resolve(path)
-        if path.suffix == ".safetensors":
-            model, header = load_weights(path, device)
-            return cls(model, header["window"], device)
-        from uno.train import load_checkpoint, load_model
-        from uno.train.config import TrainConfig, from_dict
-
-        cfg = from_dict(TrainConfig, load_checkpoint(path)["config"], "")
-        window = training_window(cfg)
-        return cls(load_model(path, device), {"history": window.history, "interval_s": window.interval_s},
-                   device)
+        ``weights_only=True``), through ``uno.loading.load_world_model``. Neither unpickles code."""
+        world = load_world_model(path, device)
+        return cls(world.model, world.window, device)
 
     @property
     def cfg(self):
@@ -250,8 +241,6 @@ class Forecaster:
 
     def renderer_config(self) -> RendererConfig:
         """The ``RendererConfig`` preset of the model's preset (``paper`` for a custom model)."""
-        from uno.model.weights import preset_of
-
         preset = preset_of(self.cfg)
         return RendererConfig.preset(preset if preset in ("paper", "small") else "paper")
 
@@ -280,16 +269,3 @@ class Forecaster:
         ys = torch.linspace(-width / 2, width / 2, math.ceil(width / spacing) + 1)
         x, y, z = torch.meshgrid(xs, ys, torch.tensor([float(h) for h in heights]), indexing="ij")
         return torch.stack([x, y, z], -1).reshape(-1, 3)
-
-
-def training_window(cfg):
-    """The ``WindowConfig`` a training config's data section gives its windows (``uno.train.TrainConfig``)."""
-    from uno.data.synthetic import SyntheticConfig
-    from uno.data.windows import WindowConfig
-
-    options = dict(cfg.data.options)
-    window = options.get("window", {})
-    if cfg.data.dataset == "synthetic":
-        base = SyntheticConfig.preset(options.get("preset", "paper")).window
-        return dataclasses.replace(base, **window)
-    return WindowConfig.preset(cfg.data.dataset, **window)

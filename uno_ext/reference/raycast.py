@@ -34,13 +34,45 @@ def _line(o, e):
     return torch.where(overflow, half, d), torch.where(overflow, 0.5, 1.0)
 
 
+def _at(o, d, scale, t):
+    """o + t (e - o) per axis ([R, 3]), at half scale where e - o overflows."""
+    return torch.where(scale == 1.0, o + t[:, None] * d, (o * 0.5 + t[:, None] * d) * 2.0)
+
+
+def _enter_box(o, d, scale, planes):
+    """(t0 [R], r [R, 3]): where each segment that starts far outside the grid's box (travelling
+    more than 2^20 box extents along some axis before it enters) enters it, the largest crossing of
+    a near face, and the point there, from which crossings are measured (kernel: enter_box);
+    t0 = 0 and r = o otherwise."""
+    t0 = torch.zeros(len(o), dtype=torch.float64, device=o.device)
+    entry = torch.full_like(t0, -1, dtype=torch.int64)
+    face = torch.zeros_like(t0)
+    for a, p in enumerate(planes):
+        forward = d[:, a] > 0
+        f = torch.where(forward, p[0], p[-1])
+        outside = (d[:, a] != 0) & torch.where(forward, o[:, a] < f, o[:, a] > f)
+        t = (f * scale[:, a] - o[:, a] * scale[:, a]) / torch.where(d[:, a] == 0, 1.0, d[:, a])
+        later = outside & (t > t0)
+        t0, entry = torch.where(later, t, t0), torch.where(later, a, entry)
+        face = torch.where(later, f, face)
+    half_d = torch.where(scale == 1.0, d * 0.5, d)
+    half_extent = torch.stack([p[-1] * 0.5 - p[0] * 0.5 for p in planes])
+    far = ((t0[:, None] * half_d).abs() > 2.0**20 * half_extent[None, :]).any(1) & (entry >= 0)
+    t0 = torch.where(far, t0, 0.0)
+    axis = torch.arange(3, device=o.device)[None, :]
+    r = torch.where(entry[:, None] == axis, face[:, None], _at(o, d, scale, t0))
+    return t0, torch.where(far[:, None], r, o)
+
+
 def _intervals(o, e, planes, shape):
     """Cells along segments o -> e ([R, 3] float64, finite).
 
     Returns (start [R, M + 1] ray parameter where each interval begins, cell [R, M + 1] flat index,
-    visited [R, M + 1]), intervals in ray order; M = number of planes.
+    visited [R, M + 1]), intervals in ray order; M = number of planes. Crossings are measured from
+    the box entry (as the kernels do), start = t0 + crossing clamped to [0, 1] (0 for the first).
     """
     d, scale = _line(o, e)
+    t0, r = _enter_box(o, d, scale, planes)
     rays = len(o)
     start_cell, crossings = [], []
     for a, n in enumerate(shape):
@@ -52,7 +84,7 @@ def _intervals(o, e, planes, shape):
         k = torch.arange(n + 1, device=o.device)
         crossed = torch.where(forward[:, None], (k > first[:, None]) & (k <= last[:, None]),
                               (k <= first[:, None]) & (k > last[:, None])) & ~parallel[:, None]
-        t = (p[None, :] * scale[:, a, None] - o[:, a, None] * scale[:, a, None]) / \
+        t = (p[None, :] * scale[:, a, None] - r[:, a, None] * scale[:, a, None]) / \
             torch.where(parallel, 1.0, d[:, a])[:, None]
         crossings.append(torch.where(crossed, t, torch.inf).sort(1).values)
         start_cell.append((first, torch.where(forward, 1, -1)))
@@ -75,7 +107,9 @@ def _intervals(o, e, planes, shape):
         c = first[:, None] + direction[:, None] * passed
         inside &= (c >= 0) & (c < shape[a])
         cell = cell * shape[a] + c.clamp(0, shape[a] - 1)
-    return breaks, cell, visited & inside
+    start = (t0[:, None] + breaks).clamp(0.0, 1.0)
+    start[:, 0] = 0.0
+    return start, cell, visited & inside
 
 
 def _finite_rays(origins, ends):

@@ -41,7 +41,10 @@ def sample_ray_queries(origins, points, times, pos_mask, neg_mask, n_pos, n_neg,
             >= neg_len[ray]
     u = torch.rand(n, generator=gen, dtype=torch.float64, device=device)[:, None]
     s, p, d = origins[ray].double(), points[ray].double(), direction[ray]
-    unit = d / length[ray, None]
+    # The unit direction from components scaled by the largest (exact): dividing by a subnormal
+    # length, rounded to a few bits, would step off the ray.
+    scaled = d / d.abs().amax(1, keepdim=True)
+    unit = scaled / torch.linalg.vector_norm(scaled, dim=1, keepdim=True)
     xyz = torch.where(positive[:, None], p + u * delta * unit, s + u * d)
     queries = torch.cat([xyz, times[ray, None].double()], dim=1).to(points.dtype)
     return queries, positive, ray

@@ -20,6 +20,7 @@ MINUTES=${MINUTES:-7}
 FT_CONFIG=${FT_CONFIG:-medium}  # FT_CONFIG=small with a tiny OVERRIDES and small CKPTs: a CPU smoke test
 read -r -a OVERRIDE_ARGS <<< "${OVERRIDES:-}"
 PY=${PY:-python}
+UNO=${UNO:-uno}  # the installed command (a venv's bin/uno)
 export PYTHONUNBUFFERED=1
 start=$(date +%s)
 if [ "${INSTALL:-1}" = 1 ]; then
@@ -34,7 +35,8 @@ for pair in uno=uno unbalanced=unbalanced fsr=free_space_rendering dr=depth_rend
 done
 # Render the synthetic logs once before the processes start (they share the cache).
 "$PY" -c 'import sys
-from uno.train.finetune import load_finetune_config, cached_dataset
+from uno.loading.build import cached_dataset
+from uno.loading.finetune_config import load_finetune_config
 cfg = load_finetune_config(sys.argv[1], sys.argv[2:] + ["data.num_workers=16"])
 print(len(cached_dataset(None, cfg.data, cfg.run.seed)), "labelled windows cached", flush=True)' "$FT_CONFIG" \
   "${OVERRIDE_ARGS[@]}"
@@ -56,11 +58,11 @@ for job in "${jobs_list[@]}"; do
   [ "$left" -gt 60 ] || { echo "no time left for: $job (run again to go on)"; continue; }
   read -r -a words <<< "$job"
   log=$OUT/$(echo "$job" | tr ' ' '_' | tr -d -- '-').log
-  "$PY" -m uno.jobs.bev_results "${words[@]}" --out "$OUT" --config "$FT_CONFIG" "${overrides[@]}" \
+  "$UNO" bev-study "${words[@]}" --out "$OUT" --config "$FT_CONFIG" "${overrides[@]}" \
     --minutes "$(awk "BEGIN {print $left / 60}")" > "$log" 2>&1 &
 done
 while [ "$(jobs -rp | wc -l)" -gt 0 ]; do wait -n || failed=1; done
 for log in "$OUT"/*.log; do echo "== $log"; tail -n 3 "$log"; done
-"$PY" -m uno.jobs.bev_results report --out "$OUT"
+"$UNO" bev-study report --out "$OUT"
 echo "done in $(( $(date +%s) - start )) s on $(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null || echo cpu)"
 exit $failed

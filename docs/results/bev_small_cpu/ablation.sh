@@ -9,6 +9,7 @@ set -euo pipefail
 OUT=${1:-runs/bev_small_ablation}
 STEPS=${STEPS:-500}
 PY=${PY:-python}
+UNO=${UNO:-uno}  # the installed command (a venv's bin/uno)
 export OMP_NUM_THREADS=1 PYTHONUNBUFFERED=1
 PRE=(--pretrain-config small)
 for o in data.batch_size=4 data.options.logs=32 "optim.total_steps=$STEPS" "optim.warmup_steps=$((STEPS / 50))" \
@@ -20,12 +21,12 @@ for o in optim.total_steps=600 optim.warmup_steps=20 run.checkpoint_every=50 bev
          data.options.cache_dir=~/.cache/uno/synthetic run.progress=false; do
   FT+=(--override "$o")
 done
-stage() { "$PY" -m uno.jobs.bev_results "$@" --out "$OUT" "${PRE[@]}" "${FT[@]}" > "$OUT/$1-$2.log" 2>&1; tail -n 1 "$OUT/$1-$2.log"; }
+stage() { "$UNO" bev-study "$@" --out "$OUT" "${PRE[@]}" "${FT[@]}" > "$OUT/$1-$2.log" 2>&1; tail -n 1 "$OUT/$1-$2.log"; }
 start=$(date +%s)
 mkdir -p "$OUT"
 stage pretrain uno & stage pretrain unbalanced & wait
 stage pretrain fsr & stage pretrain dr & wait
 stage ablation uno & stage ablation unbalanced & wait
 stage ablation fsr & stage ablation dr & wait
-"$PY" -m uno.jobs.bev_results report --out "$OUT" | tail -n 8
+"$UNO" bev-study report --out "$OUT" | tail -n 8
 echo "done in $(( $(date +%s) - start )) s on $(nproc --all) CPU cores"

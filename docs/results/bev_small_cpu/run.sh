@@ -13,14 +13,15 @@ STEPS=${STEPS:-600}
 BUDGETS=${BUDGETS:-1 10 100 1000 all}
 JOBS=${JOBS:-2}
 PY=${PY:-python}
+UNO=${UNO:-uno}  # the installed command (a venv's bin/uno)
 export OMP_NUM_THREADS=1 PYTHONUNBUFFERED=1
 COMMON=(--config small --resume "optim.total_steps=$STEPS" optim.warmup_steps=20 run.checkpoint_every=50
         bev.patience=4 data.num_workers=0 data.options.cache_dir=~/.cache/uno/synthetic run.progress=false)
 one() {  # $1 method folder, $2 budget, then uno finetune options
   local run=$OUT/runs/$1/$2; shift 2
   if ls "$run"/bev_eval_*.json > /dev/null 2>&1; then return 0; fi
-  "$PY" -m uno.cli finetune --labels "${run##*/}" --out "$run" "$@" "${COMMON[@]}" > "$run.log" 2>&1
-  "$PY" -m uno.cli eval-bev --checkpoint "$run/checkpoint.pt" >> "$run.log" 2>&1
+  "$UNO" finetune --labels "${run##*/}" --out "$run" "$@" "${COMMON[@]}" > "$run.log" 2>&1
+  "$UNO" eval-bev --checkpoint "$run/checkpoint.pt" >> "$run.log" 2>&1
   tail -n 2 "$run.log"
 }
 start=$(date +%s)
@@ -34,5 +35,5 @@ for b in $BUDGETS; do
   done
 done
 wait
-"$PY" -m uno.jobs.bev_results report --out "$OUT"
+"$UNO" bev-study report --out "$OUT"
 echo "done in $(( $(date +%s) - start )) s on $(nproc --all) CPU cores"

@@ -29,13 +29,14 @@ STAGE=${1:?usage: run.sh AB|CD|E|R [OUT]}
 OUT=${2:-runs/synthetic_medium}
 LIMIT=${LIMIT:-330}
 PY=${PY:-python}
+UNO=${UNO:-uno}  # the installed command (a venv's bin/uno)
 CONFIG=${CONFIG:-medium}
 read -r -a EXTRA_ARGS <<< "${EXTRA:-}"
 read -r -a EVAL_OPTIONS <<< "${EVAL_ARGS:-}"
 export PYTHONUNBUFFERED=1
 CKPT=$OUT/ckpt
 mkdir -p "$CKPT"
-UNO=("$PY" -m uno.cli)
+UNO=("$UNO")
 start=$(date +%s)
 
 if [ "${INSTALL:-1}" = 1 ]; then
@@ -44,9 +45,9 @@ if [ "${INSTALL:-1}" = 1 ]; then
 fi
 # shellcheck disable=SC2016
 "$PY" -c 'import sys
-from uno.jobs.benchmark import HELD_OUT_SEED_OFFSET
-from uno.train import load_config
-from uno.train.build import build_dataset
+from uno.jobs.common import HELD_OUT_SEED_OFFSET
+from uno.loading.config import load_config
+from uno.loading.build import build_dataset
 cfg = load_config(sys.argv[1], sys.argv[2:] + ["data.num_workers=16"])
 for seed in (cfg.run.seed, cfg.run.seed + HELD_OUT_SEED_OFFSET):
     print(f"seed {seed}: {len(build_dataset(cfg.data, seed))} windows cached", flush=True)' "$CONFIG" "${EXTRA_ARGS[@]}"

@@ -14,18 +14,20 @@ import numpy as np
 import torch
 
 from uno.eval import baselines
-from uno.jobs.benchmark import HELD_OUT_SEED_OFFSET, RAYTRACING_VOXEL, _config_of
+
+from uno.jobs.common import HELD_OUT_SEED_OFFSET, RAYTRACING_VOXEL, eval_config
 from uno.eval.pointcloud_metrics import METRICS, frame_metrics_evalkit
 from uno.eval.ray_training import future_rays
 from uno.model.renderer import RendererConfig, RenderHead
-from uno.train.build import build_dataset, load_model
+from uno.loading.build import build_dataset
+from uno.loading.models import load_model
 
 RUN, UNO = "runs/eval", "runs/demo/checkpoint.pt"
 RAY_STRIDE = 5  # as uno eval's default
 
 
 def main():
-    cfg = _config_of(UNO, [])
+    cfg = eval_config(UNO)
     rcfg = RendererConfig.preset(cfg.model.preset)
     held_out = build_dataset(cfg.data, cfg.run.seed + HELD_OUT_SEED_OFFSET)
     windows = json.load(open(f"{RUN}/results.json"))["windows"]

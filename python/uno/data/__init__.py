@@ -3,14 +3,14 @@
 Nothing is loaded at import time; adapters read files when a dataset or log is made.
 """
 
-from .av2 import AV2_CATEGORIES, Av2Dataset, load_av2_log
-from .kitti import KittiDataset, load_kitti_sequence
-from .log import Boxes, Log, PoseTrajectory, Sweep, make_sweep
-from .nuscenes import NuScenesDataset, NuScenesTables
-from .pseudo_labels import pseudo_labels
-from .stats import scene_statistics
-from .synthetic import LidarConfig, SyntheticConfig, SyntheticDataset, SyntheticWorld, WorldConfig
-from .windows import WindowConfig, WindowDataset, build_window, collate_windows
+from uno.data.av2 import AV2_CATEGORIES, Av2Dataset, load_av2_log
+from uno.data.kitti import KittiDataset, load_kitti_sequence
+from uno.data.log import Boxes, Log, PoseTrajectory, Sweep, make_sweep
+from uno.data.nuscenes import NuScenesDataset, NuScenesTables
+from uno.data.pseudo_labels import pseudo_labels
+from uno.data.stats import scene_statistics
+from uno.data.synthetic import LidarConfig, SyntheticConfig, SyntheticDataset, SyntheticWorld, WorldConfig
+from uno.data.windows import WindowConfig, WindowDataset, build_window, collate_windows
 
 __all__ = [
     "AV2_CATEGORIES", "Av2Dataset", "Boxes", "KittiDataset", "LidarConfig", "Log", "NuScenesDataset",

@@ -24,9 +24,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.feather as feather
 
-from .log import Boxes, Log, PoseTrajectory, make_sweep
-from .transforms import quat_to_matrix, se3, yaw_of
-from .windows import WindowConfig, WindowDataset
+from uno.data.log import Boxes, Log, PoseTrajectory, make_sweep
+from uno.data.transforms import quat_to_matrix, se3, yaw_of
+from uno.data.windows import WindowConfig, WindowDataset
 
 AV2_CATEGORIES = (
     "ANIMAL", "ARTICULATED_BUS", "BICYCLE", "BICYCLIST", "BOLLARD", "BOX_TRUCK", "BUS",

@@ -26,8 +26,8 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from .log import Log
-from .transforms import se3_inverse, transform_points, yaw_of
+from uno.data.log import Log
+from uno.data.transforms import se3_inverse, transform_points, yaw_of
 
 CLASS_GROUPS: Dict[str, Dict[str, Tuple[str, ...]]] = {
     "vehicle": {

@@ -15,10 +15,10 @@ from typing import Optional
 
 import numpy as np
 
-from .files import read_float32_records
-from .log import Log, PoseTrajectory, make_sweep
-from .transforms import se3_inverse
-from .windows import WindowConfig, WindowDataset
+from uno.data.files import read_float32_records
+from uno.data.log import Log, PoseTrajectory, make_sweep
+from uno.data.transforms import se3_inverse
+from uno.data.windows import WindowConfig, WindowDataset
 
 SCAN_PERIOD_S = 0.1
 

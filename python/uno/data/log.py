@@ -11,7 +11,7 @@ from typing import Callable, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .transforms import matrix_to_quat, quat_normalize, quat_to_matrix, se3, slerp
+from uno.data.transforms import matrix_to_quat, quat_normalize, quat_to_matrix, se3, slerp
 
 
 @dataclass

@@ -14,10 +14,10 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from .files import read_float32_records
-from .log import Boxes, Log, PoseTrajectory, make_sweep
-from .transforms import quat_to_matrix, se3, se3_inverse, transform_points, yaw_of
-from .windows import WindowConfig, WindowDataset
+from uno.data.files import read_float32_records
+from uno.data.log import Boxes, Log, PoseTrajectory, make_sweep
+from uno.data.transforms import quat_to_matrix, se3, se3_inverse, transform_points, yaw_of
+from uno.data.windows import WindowConfig, WindowDataset
 
 CHANNEL = "LIDAR_TOP"
 TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor",

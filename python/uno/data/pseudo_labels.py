@@ -11,7 +11,6 @@ import torch
 
 import uno_ext
 
-
 RAY_KEYS = ("rays_origin", "rays_point", "rays_time", "rays_pos_mask", "rays_neg_mask")
 """The window's ray tensors that pseudo-labelling reads, in the order of ``uno_ext.sample_ray_queries``."""
 

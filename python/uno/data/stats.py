@@ -1,16 +1,15 @@
 """Scene statistics of the synthetic world over many seeds: how busy it is to learn from.
 
-    python -m uno.data.stats --seeds 20
+``tools/scene_stats.py`` prints them per seed.
 """
 
-import argparse
 from typing import Dict, Optional
 
 import numpy as np
 
-from .synthetic.agents import CLASS_NAMES, MOVING_SPEED
-from .synthetic.config import SyntheticConfig
-from .synthetic.world import SyntheticWorld
+from uno.data.synthetic.agents import CLASS_NAMES, MOVING_SPEED
+from uno.data.synthetic.config import SyntheticConfig
+from uno.data.synthetic.world import SyntheticWorld
 
 NEAR_M = 50.0
 
@@ -40,29 +39,3 @@ def scene_statistics(seed: int, config: Optional[SyntheticConfig] = None, every_
     m = np.mean(rows, axis=0)
     return {"seed": seed, "moving_agents_50m": m[0], "moving_classes_50m": m[1], "points": m[2],
             "moving_return_fraction_50m": m[3], "classes_seen": sorted(CLASS_NAMES[c] for c in classes)}
-
-
-def main(argv: Optional[list] = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--seeds", type=int, default=20, help="number of worlds (seeds 0..n-1)")
-    p.add_argument("--every", type=float, default=2.0, help="seconds between measured sweeps")
-    p.add_argument("--preset", default="paper", choices=("paper", "small"))
-    a = p.parse_args(argv)
-    cfg = SyntheticConfig.preset(a.preset)
-    head = f"{'seed':>4} {'moving<50m':>10} {'classes':>7} {'points':>8} {'moving returns<50m':>18}  classes seen"
-    print(head)
-    stats = []
-    for seed in range(a.seeds):
-        s = scene_statistics(seed, cfg, a.every)
-        stats.append(s)
-        print(f"{seed:>4} {s['moving_agents_50m']:>10.1f} {s['moving_classes_50m']:>7.2f} {s['points']:>8.0f} "
-              f"{100 * s['moving_return_fraction_50m']:>17.1f}%  {','.join(s['classes_seen'])}")
-    keys = ("moving_agents_50m", "moving_classes_50m", "points", "moving_return_fraction_50m")
-    mean = {k: float(np.mean([s[k] for s in stats])) for k in keys}
-    union = sorted(set().union(*(s["classes_seen"] for s in stats)))
-    print(f"mean {mean['moving_agents_50m']:>10.1f} {mean['moving_classes_50m']:>7.2f} {mean['points']:>8.0f} "
-          f"{100 * mean['moving_return_fraction_50m']:>17.1f}%  {','.join(union)}")
-
-
-if __name__ == "__main__":
-    main()

@@ -20,9 +20,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from .log import Log, PoseTrajectory, Sweep
-from .transforms import se3_inverse, transform_points, wrap_angle, yaw_matrix, yaw_of
-
+from uno.data.log import Log, PoseTrajectory, Sweep
+from uno.data.transforms import se3_inverse, transform_points, wrap_angle, yaw_matrix, yaw_of
 
 EVAL_HORIZONS_S = {
     "av2": (0.6, 1.2, 1.8, 2.4, 3.0),

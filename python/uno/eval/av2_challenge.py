@@ -28,8 +28,14 @@ from typing import Callable, Dict, Iterator, List, Sequence, Tuple
 import numpy as np
 import torch
 
-from uno.eval.pointcloud_metrics import (MODES, MetricAccumulator, frame_metrics_4docc, frame_metrics_4docc_points,
-                                         frame_metrics_evalkit)
+from uno.data.windows import window_sweeps
+from uno.eval.pointcloud_metrics import (
+    MODES,
+    MetricAccumulator,
+    frame_metrics_4docc,
+    frame_metrics_4docc_points,
+    frame_metrics_evalkit,
+)
 
 Frames = Dict[str, List[np.ndarray]]
 """frame id -> per future step float64 [n, 6] (queries), [n, 7] (annotations) or [n, 1] (submissions)."""
@@ -365,8 +371,6 @@ class ChallengeFrame:
         return log.extrinsics[log.sensor_names.index(self.sensor)]
 
     def __call__(self, index: int, rays: Dict[str, torch.Tensor]):
-        from uno.data.windows import window_sweeps
-
         li, ref = self.dataset.index[index]
         log = self.dataset.logs[li]
         ego_lidar = self._lidar(log)

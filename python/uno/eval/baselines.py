@@ -29,10 +29,15 @@ import numpy as np
 import torch
 
 import uno_ext
-from uno.model.renderer import (RendererConfig, RenderHead, inference_autocast, logits_along_rays,
-                                occupancy_along_rays, ray_queries)
-
-from .ray_training import encode_window
+from uno.eval.ray_training import encode_window
+from uno.model.renderer import (
+    RendererConfig,
+    RenderHead,
+    inference_autocast,
+    logits_along_rays,
+    occupancy_along_rays,
+    ray_queries,
+)
 
 Readout = Callable[[torch.Tensor, torch.Tensor], Dict[str, torch.Tensor]]
 """(logits [r, N_r], inside [r, N_r]) of a chunk of rays -> {row name: depth [r]}."""

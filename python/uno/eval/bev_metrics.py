@@ -28,7 +28,7 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 import torch
 
-from .bootstrap import percentile_interval, window_resamples
+from uno.eval.bootstrap import percentile_interval, window_resamples
 
 THRESHOLDS = torch.arange(101, dtype=torch.float64) / 100
 

@@ -21,9 +21,15 @@ from tqdm import tqdm
 
 from uno.data.rays import future_rays, select_horizons
 from uno.data.windows import spread_indices, window_sweeps
-
-from .pointcloud_metrics import (METRICS, MODES, MetricAccumulator, depth_errors, frame_metrics_4docc,
-                                 frame_metrics_evalkit, ray_errors_4docc)
+from uno.eval.pointcloud_metrics import (
+    METRICS,
+    MODES,
+    MetricAccumulator,
+    depth_errors,
+    frame_metrics_4docc,
+    frame_metrics_evalkit,
+    ray_errors_4docc,
+)
 
 DepthMethod = Callable[[Dict, Dict[str, torch.Tensor]], Union[torch.Tensor, Dict[str, torch.Tensor]]]
 """(window, rays) -> depth [R] (m), or {row name: depth [R]} for a method that gives several rows."""

@@ -18,7 +18,6 @@ from uno.data.rays import horizon_rays, pick_per_sweep
 from uno.model.renderer import RendererConfig, RenderHead, logits_along_rays
 
 
-
 def holdout_split(dataset, n_val: int) -> Tuple[List[int], List[int]]:
     """(train, validation) window indices for early stopping: the validation windows are ``n_val`` spread
     over the last log of a multi-log ``WindowDataset`` (so they share no sweep with the training windows),

@@ -37,11 +37,11 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
+from uno.eval.bootstrap import percentile_interval, window_resamples
+from uno.eval.visibility import EvalGrid, available_bytes, check_memory, sweep_rays, visibility_codes
 from uno_ext.raycast import UNKNOWN
-
-from .bootstrap import percentile_interval, window_resamples
-from .visibility import EvalGrid, available_bytes, check_memory, sweep_rays, visibility_codes
 
 NEGATIVE, NOT_EVALUATED = -1, -2  # point labels besides the class ids (>= 0) of positives
 LOGIT_EDGES = np.linspace(-16.0, 16.0, 3201)
@@ -265,8 +265,6 @@ def evaluate_recall(predictors: Dict[str, PredictorFactory], dataset, indices: S
         raise ValueError("evaluate_recall: argument 'indices' names no window")
     bytes_per_point = 16 + 8 + 4 * len(predictors)  # query, label, one score per method
     check_memory(cfg.grid, cfg.times, bytes_per_point, device, available_bytes(device))
-    from tqdm import tqdm
-
     scores = {name: [] for name in predictors}
     labels, histograms = [], {name: [] for name in predictors}
     for index in tqdm(indices, desc="recall", unit="window", disable=not progress):

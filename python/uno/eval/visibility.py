@@ -6,6 +6,7 @@ visibility is its cell's code (``uno_ext.UNKNOWN`` / ``FREE`` / ``OCCUPIED``).
 """
 
 import math
+import os
 from dataclasses import dataclass
 from typing import Dict, Sequence, Tuple
 
@@ -111,6 +112,4 @@ def available_bytes(device: torch.device) -> int:
     """Free memory on ``device``: CUDA's free bytes, or the host's available physical memory."""
     if device.type == "cuda":
         return torch.cuda.mem_get_info(device)[0]
-    import os
-
     return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")

@@ -1,11 +1,11 @@
 """``uno eval``: the point cloud forecasting benchmark of a trained UnO and the paper's baselines.
 
-From a training checkpoint: trains the learned renderer on the training windows (UnO frozen; early stopping
-on held-out training windows), obtains the baseline world models (given checkpoints, or trained here on the
-same data and schedule with ``train_baselines``), predicts every held-out window once per method, scores
-those depths at the dataset's horizons in each protocol (by default both: ``4d-occ`` for the Table 1 shape,
-``evalkit`` for the Table 3 shape), with paired bootstrap intervals against UnO, and writes ``results.md`` /
-``results.json``.
+From a trained UnO (a training checkpoint or a weights file): trains the learned renderer on the training
+windows (UnO frozen; early stopping on held-out training windows), takes the baseline world models given
+(``uno eval --train-baselines`` trains them first on the same data and schedule: ``uno.jobs.world_models``),
+predicts every held-out window once per method, scores those depths at the dataset's horizons in each protocol
+(by default both: ``4d-occ`` for the Table 1 shape, ``evalkit`` for the Table 3 shape), with paired bootstrap
+intervals against UnO, and writes ``results.md`` / ``results.json``.
 
 Split: by default every non-overlapping window of the held-out logs and every ray of each horizon's sweep;
 ``ray_stride=CHALLENGE_RAY_STRIDE`` (``uno eval --rays challenge``) scores the AV2 challenge's 20% subset of
@@ -29,57 +29,37 @@ from uno.data.rays import horizon_rays, sweep_period_s
 from uno.data.windows import EVAL_HORIZONS_S
 from uno.eval import baselines
 from uno.eval.av2_challenge import ChallengeFrame
-from uno.eval.forecast import (CHALLENGE_RAY_STRIDE, WindowStore, evaluate_forecasts, frame_rays,
-                               held_out_windows, paired_bootstrap, write_results)
+from uno.eval.forecast import (
+    CHALLENGE_RAY_STRIDE,
+    WindowStore,
+    evaluate_forecasts,
+    frame_rays,
+    held_out_windows,
+    paired_bootstrap,
+    write_results,
+)
 from uno.eval.pointcloud_metrics import MODES
 from uno.eval.ray_training import fit_renderers
+from uno.jobs.common import BASELINES, HELD_OUT_SEED_OFFSET, RAYTRACING_VOXEL, eval_config
+from uno.loading.build import build_dataset
+from uno.loading.config import TrainConfig
+from uno.loading.device import pick_device
+from uno.loading.models import load_model, load_world_model
 from uno.model.renderer import RendererConfig, RenderHead
-from uno.train.build import build_dataset, build_trainer, load_model
-from uno.train.checkpoint import load_checkpoint
-from uno.train.config import TrainConfig, apply_override, from_dict
-from uno.train.distributed import pick_device
 
-HELD_OUT_SEED_OFFSET = 10_000  # as ``uno demo``: held-out synthetic logs use seeds no training log uses
 THRESHOLDS = (0.5, 0.8, 0.9, 0.95)
-RAYTRACING_VOXEL = 0.2  # metres
 ONLY = ("oracle", "renderers")  # the parts run_benchmark(only=...) can do alone
-BASELINES = ("Unbalanced UnO", "Free-Space-Rendering", "Depth-Rendering")
-LOSS_MODE = {"UnO": "balanced", "Unbalanced UnO": "unbalanced", "Free-Space-Rendering": "free_space_rendering",
-             "Depth-Rendering": "depth_rendering"}  # each world model's `uno train` loss.mode
-BASELINE_FOLDER = {"Unbalanced UnO": "unbalanced_uno", "Free-Space-Rendering": "free_space_rendering",
-                   "Depth-Rendering": "depth_rendering"}
-
-
-def _config_of(checkpoint, overrides: Sequence[str]) -> TrainConfig:
-    tree = load_checkpoint(checkpoint)["config"]
-    for item in overrides:
-        if item.startswith("model."):
-            raise ValueError(f"override '{item}': the model is the checkpoint's ({checkpoint}); overrides may "
-                             f"not change it")
-        apply_override(tree, item)
-    return from_dict(TrainConfig, tree, "")
 
 
 def check_same_setup(name: str, checkpoint, cfg: TrainConfig) -> None:
     """Raises ValueError naming ``checkpoint`` when its model preset or data differ from ``cfg``'s (a world
     model of another preset, or trained on other data, cannot be compared on this benchmark)."""
-    other = from_dict(TrainConfig, load_checkpoint(checkpoint)["config"], "")
+    other = eval_config(checkpoint)
     for section, key in (("model", "preset"), ("model", "overrides"), ("data", "dataset"), ("data", "options")):
         mine, theirs = getattr(getattr(cfg, section), key), getattr(getattr(other, section), key)
         if mine != theirs:
             raise ValueError(f"{name} checkpoint {checkpoint}: its {section}.{key} is {theirs!r}, the UnO "
                              f"checkpoint's is {mine!r}; evaluate world models of one preset and data")
-
-
-def train_world_model(name: str, cfg: TrainConfig, out: Path):
-    """Trains baseline ``name`` (one of ``BASELINES``) on ``cfg``'s data and schedule with ``uno train``'s
-    trainer into ``out / <folder>`` (resumable: a run cut short goes on); returns (model, checkpoint path)."""
-    tree = cfg.to_dict()
-    tree["loss"]["mode"] = LOSS_MODE[name]
-    tree["run"]["out_dir"] = str(out / BASELINE_FOLDER[name])
-    trainer = build_trainer(from_dict(TrainConfig, tree, ""), resume=True)
-    trainer.fit()
-    return trainer.model.eval(), Path(tree["run"]["out_dir"]) / "checkpoint.pt"
 
 
 def file_digest(path) -> str:
@@ -162,7 +142,7 @@ def _held_out(cfg: TrainConfig, eval_root: Optional[str], held_out_seed: Optiona
 def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: Optional[str] = None,
                   renderer_steps: Optional[int] = None, windows: Optional[int] = None, ray_stride: int = 1,
                   modes: Sequence[str] = MODES, baseline_checkpoints: Optional[Dict[str, str]] = None,
-                  train_baselines: bool = False, train_only: Sequence[str] = (), eval_root: Optional[str] = None,
+                  eval_root: Optional[str] = None,
                   held_out_seed: Optional[int] = None, horizons: Optional[Sequence[float]] = None,
                   only: Optional[str] = None, renderer_minutes: Optional[float] = None,
                   progress: bool = True) -> Dict:
@@ -171,22 +151,19 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
     ``renderer`` is a ``RendererConfig`` preset name, by default the checkpoint's model preset;
     ``renderer_steps`` caps the renderer's steps (default: its ``max_steps``; early stopping picks the step),
     ``renderer_minutes`` their training time (a run that must end by then; the record says "deadline").
-    ``horizons`` (s) default to the dataset's (``EVAL_HORIZONS_S``). ``train_only``: names of ``BASELINES``
-    to train into ``out_dir``, then stop (a run in parts, one baseline per call). ``only`` (one of ``ONLY``)
+    ``horizons`` (s) default to the dataset's (``EVAL_HORIZONS_S``); ``baseline_checkpoints`` {name: path}
+    names the baselines' world models (``uno.jobs.world_models`` trains them). ``only`` (one of ``ONLY``)
     does one part into ``out_dir`` and stops: "oracle" marches the oracle floor of the split into
     ``out_dir/oracle`` (no GPU needed), "renderers" trains the learned renderers; a later full run reuses both.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = _config_of(checkpoint, overrides)
+    cfg = eval_config(checkpoint, overrides)
     given = {k: v for k, v in (baseline_checkpoints or {}).items() if v}
     for name, path in given.items():
         check_same_setup(name, path, cfg)
     if only is not None and only not in ONLY:
         raise ValueError(f"argument 'only' must be one of {ONLY} or None, got {only!r}")
-    unknown = [n for n in train_only if n not in BASELINES]
-    if unknown:
-        raise ValueError(f"argument 'train_only' must name baselines among {BASELINES}, got {unknown}")
     device = pick_device(cfg.run.device)
     rcfg = RendererConfig.preset(renderer or cfg.model.preset)
     horizons = tuple(horizons or EVAL_HORIZONS_S[cfg.data.dataset])
@@ -210,10 +187,6 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
               f"{len(indices) * len(horizons)} frames), sweep nearest each within {period / 2:.3f} s")
     print(f"evaluating on {split}; protocols: {', '.join(modes)}", flush=True)
 
-    if train_only:
-        trained = {name: train_world_model(name, cfg, out)[1] for name in train_only}
-        print("trained: " + ", ".join(f"{k} -> {v}" for k, v in trained.items()))
-        return {}
     oracle = (baselines.OracleOccupancy(held_out.occupancy, rcfg, cache_dir=out / "oracle", data_key=data_key)
               if hasattr(held_out, "occupancy") else None)
     if only == "oracle":
@@ -225,20 +198,16 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
             oracle(sample, frame_rays(sample, device, horizons, period, ray_stride, f"window {index}")[0])
         print(f"oracle depths of {len(indices)} windows in {out / 'oracle'} ({oracle.reused} of them there already)")
         return {}
-    uno = load_model(checkpoint, device)
-    world_models, trained = {"UnO": uno}, {}
-    for name in BASELINES:
-        if name in given:
-            world_models[name] = load_model(given[name], device)
-        elif train_baselines:
-            world_models[name], trained[name] = train_world_model(name, cfg, out)
+    world = load_world_model(checkpoint, device)
+    uno = world.model
+    world_models = {"UnO": uno, **{name: load_model(given[name], device) for name in BASELINES if name in given}}
 
     methods, renderer_fits = {}, {}
     if oracle is not None:
         methods["Oracle occupancy"] = oracle
     roi = (uno.cfg.x_range, uno.cfg.y_range)
     methods["RayTracing"] = baselines.RayTracing((*roi, uno.cfg.z_range), RAYTRACING_VOXEL, rcfg.max_depth)
-    learned = {name: (model, str(checkpoint) if name == "UnO" else str(given.get(name) or trained[name]))
+    learned = {name: (model, str(world.path) if name == "UnO" else str(given[name]))
                for name, model in world_models.items() if name != "Depth-Rendering"}
     heads = _renderers(learned, rcfg, cfg, out, device, train_set, horizons, renderer_steps, progress,
                        renderer_minutes)
@@ -277,7 +246,7 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
     missing = [n for n in BASELINES if n not in world_models]
     md = write_results(out, results, split, bootstrap=paired_bootstrap(results, seed=cfg.run.seed), extra={
         "checkpoint": str(checkpoint), "renderer": dataclasses.asdict(rcfg), "renderer_fit": renderer_fits,
-        "baseline_checkpoints": {**given, **{k: str(v) for k, v in trained.items()}},
+        "baseline_checkpoints": {k: str(v) for k, v in given.items()},
         "missing_baselines": missing, "windows": indices, "horizons_s": list(horizons), "ray_stride": ray_stride,
         "windows_reused": store.reused})
     print(md)

@@ -1,28 +1,28 @@
-"""The BEV results run (issue 15, point 7): Fig. 3 (mAP against labelled frames: UnO fine-tuned, UnO frozen,
+"""``uno bev-study``: the BEV results of Fig. 3 (mAP against labelled frames: UnO fine-tuned, UnO frozen,
 ImplicitO, MP3) and Table 2's BEV columns (mAP and Soft-IoU per pre-training procedure, fine-tuned
 frozen on 100 frames as the paper does), in stages that each fit one call of a few GPU minutes:
 
-    python -m uno.jobs.bev_results pretrain uno        --out OUT   # also: unbalanced, fsr, dr
-    python -m uno.jobs.bev_results finetune uno        --out OUT   # also: uno_frozen, implicito, mp3
-    python -m uno.jobs.bev_results ablation            --out OUT   # or one: ablation uno | unbalanced | fsr | dr
-    python -m uno.jobs.bev_results report              --out OUT   # CPU: tables, PNG, JSON
-    python -m uno.jobs.bev_results next --out OUT --minutes 7     # or: the next unfinished stages, in order
+    uno bev-study pretrain uno        --out OUT   # also: unbalanced, fsr, dr
+    uno bev-study finetune uno        --out OUT   # also: uno_frozen, implicito, mp3
+    uno bev-study ablation            --out OUT   # or one: ablation uno | unbalanced | fsr | dr
+    uno bev-study report              --out OUT   # CPU: tables, PNG, JSON
+    uno bev-study next --out OUT --minutes 7     # or: the next unfinished stages, in order
 
 Every stage skips what is already complete in OUT and resumes what is not (exactly: checkpoints), and
 with ``--minutes M`` pauses cleanly at the first validation after M minutes; run it again to go on. On one
 GPU, in calls of at most 9 minutes, repeating a stage until it no longer prints "paused":
 
     W="--pretrain-override data.num_workers=8"; F="--override data.num_workers=8 --minutes 7"
-    python -m uno.jobs.bev_results pretrain uno --out OUT $W --minutes 7
-    python -m uno.jobs.bev_results pretrain unbalanced --out OUT $W --minutes 7
-    python -m uno.jobs.bev_results pretrain fsr --out OUT $W --minutes 7
-    python -m uno.jobs.bev_results pretrain dr --out OUT $W --minutes 7
-    python -m uno.jobs.bev_results finetune uno --out OUT $F        # then uno_frozen, implicito, mp3
-    python -m uno.jobs.bev_results ablation --out OUT $F
-    python -m uno.jobs.bev_results report --out OUT
+    uno bev-study pretrain uno --out OUT $W --minutes 7
+    uno bev-study pretrain unbalanced --out OUT $W --minutes 7
+    uno bev-study pretrain fsr --out OUT $W --minutes 7
+    uno bev-study pretrain dr --out OUT $W --minutes 7
+    uno bev-study finetune uno --out OUT $F        # then uno_frozen, implicito, mp3
+    uno bev-study ablation --out OUT $F
+    uno bev-study report --out OUT
 
 or the same plan in one command repeated until it prints the report:
-``python -m uno.jobs.bev_results next --out OUT $W $F``.
+``uno bev-study next --out OUT $W $F``.
 
 Layout: ``OUT/pretrain/<method>/checkpoint.pt`` (copy a checkpoint there to reuse one, or a weights file as
 ``checkpoint.safetensors``),
@@ -30,18 +30,19 @@ Layout: ``OUT/pretrain/<method>/checkpoint.pt`` (copy a checkpoint there to reus
 ``tb/``), and the report's ``OUT/bev_results.md``, ``OUT/bev_results.json``, ``OUT/fig3_bev_map.png``.
 """
 
-import argparse
 import json
 import time
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
+from uno.eval.bev_metrics import fmt, paired_bootstrap
+from uno.jobs.common import LOSS_MODE
+from uno.jobs.eval_bev import run_eval_bev
+from uno.loading.checkpoint import load_checkpoint
+from uno.loading.config import load_config
+from uno.train.bev import run_finetune
 from uno.train.build import build_trainer
-from uno.train.config import load_config
-from uno.train.finetune import run_finetune
-
-from .benchmark import LOSS_MODE
-from .eval_bev import run_eval_bev
+from uno.viz.bev_semantic import plot_label_curve
 
 PRETRAIN = {"uno": "UnO", "unbalanced": "Unbalanced UnO", "fsr": "Free-Space-Rendering", "dr": "Depth-Rendering"}
 FINETUNE = {"uno": ("UnO", "bev", False), "uno_frozen": ("UnO frozen", "bev", True),
@@ -122,17 +123,13 @@ def _pretrained(out: Path, method: str) -> Path:
     if not path.exists() and path.with_suffix(".safetensors").exists():
         return path.with_suffix(".safetensors")
     if not path.exists():
-        raise FileNotFoundError(f"{path} does not exist: run `python -m uno.jobs.bev_results pretrain {method} "
+        raise FileNotFoundError(f"{path} does not exist: run `uno bev-study pretrain {method} "
                                 f"--out {out}` first (or copy a {PRETRAIN[method]} checkpoint or weights file there)")
     return path
 
 
 def report(out: Path) -> Dict:
     """Collects every finished run into ``bev_results.json`` / ``.md`` and the Fig. 3-shaped PNG."""
-    from uno.viz.bev_semantic import plot_label_curve
-
-    from uno.eval.bev_metrics import fmt
-
     rows, windows = {}, {}  # windows: {budget: {label: per-window records}} for the paired intervals
     for method, (label, _, _) in FINETUNE.items():
         for run in sorted((out / "runs" / method).glob("*"), key=lambda r: (not r.name.isdigit(), int(r.name)
@@ -193,8 +190,6 @@ def report(out: Path) -> Dict:
 def _difference(scored: Dict[str, tuple], label: str, reference: str) -> Optional[List[float]]:
     """95% paired-bootstrap interval of ``label``'s mAP minus ``reference``'s over their common evaluation
     windows; None for the reference itself, when either is missing or they were scored on other windows."""
-    from uno.eval.bev_metrics import paired_bootstrap
-
     if label == reference or label not in scored or reference not in scored:
         return None
     (mine, records), (theirs, ref_records) = scored[label], scored[reference]
@@ -218,8 +213,6 @@ def _jobs(stage: str, method: Optional[str], out: Path, budgets: Sequence[str]) 
 
 def _complete(stage: str, method: Optional[str], out: Path, a) -> bool:
     """Whether a stage of the plan has nothing left to do."""
-    from uno.train.checkpoint import load_checkpoint
-
     if stage == "pretrain":
         path = out / "pretrain" / method / "checkpoint.pt"
         if not path.exists():
@@ -270,36 +263,13 @@ def run_next(a, out: Path, deadline: Optional[float], datasets: dict) -> None:
             return
 
 
-def main(argv: Optional[Sequence[str]] = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("stage", choices=("next", "pretrain", "finetune", "ablation", "report"))
-    p.add_argument("method", nargs="?", help="pretrain: uno | unbalanced | fsr | dr; finetune: uno | "
-                                             "uno_frozen | implicito | mp3; ablation (optional): one "
-                                             "pre-training procedure")
-    p.add_argument("--out", required=True, help="results folder")
-    p.add_argument("--pretrain-config", default="small", help="world-model config of `uno train` (pretrain)")
-    p.add_argument("--pretrain-override", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--config", default=None, help="fine-tuning config (default: the world model's preset)")
-    p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE", help="fine-tuning override")
-    p.add_argument("--budgets", default=",".join(BUDGETS), help="comma-separated label budgets (finetune)")
-    p.add_argument("--grid", default=None, help="evaluation grid (default: the config's bev.eval_grid)")
-    p.add_argument("--windows", type=int, default=None, help="held-out windows evaluated (default: all at stride)")
-    p.add_argument("--window-stride", type=int, default=5, help="evaluate every n-th held-out window")
-    p.add_argument("--minutes", type=float, default=None, help="pause cleanly after this many minutes")
-    a = p.parse_args(argv)
+def run_bev_study(a) -> None:
+    """``uno bev-study``: the stage ``a.stage`` (or ``next``: the unfinished stages in order) with the options
+    of the command line's namespace ``a`` (``uno.cli``)."""
     out = Path(a.out)
     deadline = time.time() + 60 * a.minutes if a.minutes else None
     datasets: dict = {}
     if a.stage == "next":
         run_next(a, out, deadline, datasets)
         return
-    choices = {"pretrain": PRETRAIN, "finetune": FINETUNE}.get(a.stage)
-    if choices is not None and a.method not in choices:
-        p.error(f"{a.stage} needs a method: one of {sorted(choices)}")
-    if a.stage == "ablation" and a.method is not None and a.method not in PRETRAIN:
-        p.error(f"ablation's method must be one of {sorted(PRETRAIN)}, got {a.method!r}")
     run_stage(a.stage, a.method, a, out, deadline, datasets)
-
-
-if __name__ == "__main__":
-    main()

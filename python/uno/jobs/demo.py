@@ -20,14 +20,14 @@ from uno.eval.baselines import RayTracing
 from uno.eval.occupancy import OccupancyEvalConfig, evaluate, format_results
 from uno.eval.pointcloud_metrics import depth_errors
 from uno.forecaster import Forecaster
+from uno.jobs.common import HELD_OUT_SEED_OFFSET, RAYTRACING_VOXEL
+from uno.jobs.forecast import ForecastOptions, nearest_sweeps, run_forecast
+from uno.loading.build import build_dataset
+from uno.loading.config import load_config
 from uno.model.renderer import RendererConfig
 from uno.model.weights import preset_of, shipped_names
-from uno.train.build import build_dataset, build_trainer
-from uno.train.config import load_config
+from uno.train.build import build_trainer
 from uno.viz.pointcloud import plot_pointcloud_forecast
-
-from .benchmark import HELD_OUT_SEED_OFFSET, RAYTRACING_VOXEL
-from .forecast import ForecastOptions, nearest_sweeps, run_forecast
 
 HELD_OUT_WINDOWS = 8
 PICTURES = 2

@@ -20,14 +20,17 @@ from pathlib import Path
 from typing import Dict, Optional, Sequence, Tuple
 
 import torch
+from tqdm import tqdm
 
 from uno.data.bev_labels import bev_labels
-from uno.eval.bev_metrics import BevMetrics, fmt
-from uno.train.distributed import pick_device
+from uno.data.labelled import LabelledWindows, class_list
 from uno.data.windows import spread_indices
-from uno.train.finetune import LabelledWindows, cached_dataset, check_region, class_list, load_bev_model
-
-HELD_OUT_SEED_OFFSET = 10_000  # as ``uno demo`` and ``uno eval``
+from uno.eval.bev_metrics import BevMetrics, fmt
+from uno.jobs.common import HELD_OUT_SEED_OFFSET
+from uno.loading.build import cached_dataset, check_region
+from uno.loading.device import pick_device
+from uno.loading.models import load_bev_model
+from uno.viz.bev_semantic import plot_bev_semantic
 
 
 @dataclass(frozen=True)
@@ -103,9 +106,7 @@ def evaluate_bev(model, cfg, names: Sequence[str], grid: BevGrid, dataset, indic
                  pictures: Optional[Path] = None, progress: bool = True) -> Dict:
     """Metrics summary (``BevMetrics.summary``) of ``model`` on windows ``indices`` of ``dataset``; with
     ``pictures``, writes the first window's per-class prediction-vs-label figures there."""
-    from tqdm import tqdm
-
-    found, group = class_list(cfg, dataset)
+    found, group = class_list(cfg.bev.classes, cfg.bev.class_groups, dataset, cfg.data.dataset)
     if tuple(found) != tuple(names):
         raise ValueError(f"the model predicts classes {list(names)}, the config asks for {list(found)}")
     windows = LabelledWindows(dataset, indices, group, max(grid.times), grid.half)
@@ -116,8 +117,6 @@ def evaluate_bev(model, cfg, names: Sequence[str], grid: BevGrid, dataset, indic
         labels = window_labels(sample["bev_tracks"], grid, len(names))
         metrics.add(scores, labels)
         if pictures is not None and j == 0:
-            from uno.viz.bev_semantic import plot_bev_semantic
-
             for c, name in enumerate(names):
                 plot_bev_semantic(pictures / f"bev_{name}_window{indices[0]}.png", scores[..., c], labels[..., c],
                                   grid, sample["points"], title=f"{name}: held-out window {indices[0]}")

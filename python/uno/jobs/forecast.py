@@ -22,11 +22,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from uno.data import Av2Dataset, KittiDataset, NuScenesDataset, SyntheticConfig, SyntheticDataset, WindowConfig
 from uno.eval.av2_challenge import SubmissionWriter
 from uno.forecaster import Forecaster, band_maximum, bev_grid
-from uno.jobs.benchmark import HELD_OUT_SEED_OFFSET  # held-out synthetic logs: seeds no training log uses
+from uno.jobs.common import HELD_OUT_SEED_OFFSET
+from uno.loading.device import pick_device
 from uno.model.weights import preset_of
-from uno.train.distributed import pick_device
 from uno.viz.forecast import animate_forecast, plot_forecast
 
 HORIZONS = {"av2": (0.6, 1.2, 1.8, 2.4, 3.0), "kitti": (0.6, 1.2, 1.8, 2.4, 3.0),
@@ -66,8 +67,6 @@ def detect_dataset(folder: Path) -> str:
 
 def open_windows(data: Optional[str], forecaster: Forecaster, times: Optional[Tuple[float, ...]], seed: int):
     """(dataset of windows with the model's history and future sweeps to max(times), its name, the times)."""
-    from uno.data import Av2Dataset, KittiDataset, NuScenesDataset, SyntheticConfig, SyntheticDataset, WindowConfig
-
     kind = "synthetic" if data is None else detect_dataset(Path(data))
     times = tuple(times or HORIZONS[kind])
     if not times or any(not t > 0 for t in times):

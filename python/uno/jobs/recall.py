@@ -13,11 +13,11 @@ import torch
 from uno.eval.forecast import held_out_windows
 from uno.eval.occupancy import model_predictor
 from uno.eval.recall import RecallConfig, evaluate_recall, write_results
-from uno.train.build import build_dataset, load_model
-from uno.train.config import TrainConfig
-from uno.train.distributed import pick_device
-
-from .benchmark import HELD_OUT_SEED_OFFSET, _config_of
+from uno.jobs.common import HELD_OUT_SEED_OFFSET, eval_config
+from uno.loading.build import build_dataset
+from uno.loading.config import TrainConfig
+from uno.loading.device import pick_device
+from uno.loading.models import load_model
 
 
 def _history(cfg: TrainConfig) -> tuple:
@@ -66,7 +66,7 @@ def run_recall(checkpoints: Dict[str, str], out_dir, cfg: RecallConfig = RecallC
     """
     if not checkpoints:
         raise ValueError("argument 'checkpoints' is empty: name at least one NAME=PATH")
-    configs = {name: _config_of(path, overrides) for name, path in checkpoints.items()}
+    configs = {name: eval_config(path, overrides) for name, path in checkpoints.items()}
     first = next(iter(configs.values()))
     for name, c in configs.items():
         if _history(c) != _history(first):

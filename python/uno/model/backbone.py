@@ -6,8 +6,8 @@ from typing import List
 import torch
 from torch import nn
 
-from .config import ModelConfig
-from .dynamic_conv import DynamicConv2d
+from uno.model.config import ModelConfig
+from uno.model.dynamic_conv import DynamicConv2d
 
 DOWNSAMPLING_BLOCKS = (0, 2, 4)
 OUTPUT_BLOCKS = (1, 3, 9)  # at 1/4, 1/8 and 1/16 of the BEV grid

@@ -21,9 +21,9 @@ statistics and dropout untouched).
 import torch
 from torch import nn
 
-from .config import ModelConfig
-from .decoder import ImplicitDecoder
-from .uno import PARTS, UnO
+from uno.model.config import ModelConfig
+from uno.model.decoder import ImplicitDecoder
+from uno.model.uno import PARTS, UnO
 
 TRAINABLE = ("all", "decoder", "head")
 

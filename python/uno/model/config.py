@@ -3,15 +3,16 @@
 The paper fixes the ROI, the voxel size, F = 128, the layer counts and the decoder widths; the values it
 leaves open (dynamic-convolution kernels K, squeeze-excitation reduction, deformable-attention layers,
 point-MLP and FPN widths, decoder block width) are chosen here so that the ``paper`` preset lands on the
-paper's parameter counts (17.4 M in all, 0.06 M in the decoder; ``python -m uno.model.summary``).
+paper's parameter counts (17.4 M in all, 0.06 M in the decoder; ``uno info --preset paper``).
 """
 
-import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Tuple
 
 import torch
+
+from uno.registry import named_preset
 
 # The backbone's deepest level is at 1/16 of the BEV grid and Z at 1/4.
 DEEPEST_STRIDE = 16
@@ -76,10 +77,7 @@ class ModelConfig:
     @classmethod
     def preset(cls, name: str, **overrides) -> "ModelConfig":
         """The named preset (``paper`` or ``small``) with optional field overrides."""
-        if name not in PRESETS:
-            raise ValueError(f"ModelConfig.preset: argument 'name' must be one of {sorted(PRESETS)}, "
-                             f"got {name!r}")
-        return dataclasses.replace(PRESETS[name], **overrides)
+        return named_preset(PRESETS, name, "ModelConfig.preset", **overrides)
 
     @property
     def grid_shape(self) -> Tuple[int, int]:

@@ -4,8 +4,8 @@ prediction, feature aggregation at q and q + dq, and three ConvONet-style residu
 import torch
 from torch import nn
 
-from . import ops
-from .config import ModelConfig
+from uno.model import ops
+from uno.model.config import ModelConfig
 
 
 class ResidualFC(nn.Module):

@@ -19,8 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .config import ModelConfig
-from .uno import UnO
+from uno.model.config import ModelConfig
+from uno.model.uno import UnO
 
 EPS = 1e-6
 

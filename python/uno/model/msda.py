@@ -11,8 +11,8 @@ from typing import List, Sequence, Tuple
 import torch
 from torch import nn
 
-from . import ops
-from .config import ModelConfig
+from uno.model import ops
+from uno.model.config import ModelConfig
 
 
 def pixel_centres(rows: int, cols: int, device=None) -> torch.Tensor:

@@ -17,7 +17,6 @@ Forecasting"), written from the paper's description; the baseline of the paper's
   nearest t; points outside the grid get logit ``OUTSIDE_LOGIT`` (probability 0).
 """
 
-import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Tuple
@@ -26,6 +25,7 @@ import torch
 from torch import nn
 
 import uno_ext
+from uno.registry import named_preset
 from uno_ext import checks as _checks
 
 OUTSIDE_LOGIT = -30.0
@@ -72,10 +72,8 @@ class Occ4DConfig:
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "Occ4DConfig":
-        if name not in PRESETS:
-            raise ValueError(f"Occ4DConfig.preset: argument 'name' must be one of {sorted(PRESETS)}, "
-                             f"got {name!r}")
-        return dataclasses.replace(PRESETS[name], **overrides)
+        """The named preset (``paper`` or ``small``) with optional field overrides."""
+        return named_preset(PRESETS, name, "Occ4DConfig.preset", **overrides)
 
     @property
     def shape(self) -> Tuple[int, int, int]:

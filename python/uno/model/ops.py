@@ -5,8 +5,7 @@ from typing import Optional, Sequence, Tuple
 import torch
 
 import uno_ext
-
-from .config import ModelConfig
+from uno.model.config import ModelConfig
 
 
 def scatter_to_bev(xy: torch.Tensor, feats: torch.Tensor, batch: torch.Tensor, batch_size: int,

@@ -3,8 +3,8 @@
 import torch
 from torch import nn
 
-from . import ops
-from .config import ModelConfig
+from uno.model import ops
+from uno.model.config import ModelConfig
 
 
 class PointEncoder(nn.Module):

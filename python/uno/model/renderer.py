@@ -8,7 +8,6 @@ ReLU between) reduces the N_r x width map to 8 x 29 = 232 features; an MLP 232-6
 """
 
 import contextlib
-import dataclasses
 from dataclasses import dataclass
 from typing import Optional, Tuple
 
@@ -18,6 +17,7 @@ from torch import nn
 from tqdm import tqdm
 
 import uno_ext
+from uno.registry import named_preset
 
 
 @dataclass
@@ -55,14 +55,7 @@ class RendererConfig:
         """``paper`` (2000 points at 0.1 m, 256 features, 90 rays per future sweep) or ``small`` (256
         points at 0.2 m for the small model's 40 m ROI, 64 features, 16 rays per sweep: CPU runs) or
         ``medium`` (the paper's head, larger inference chunks: for the medium model on a GPU)."""
-        presets = {"paper": cls(), "small": cls(n_points=256, step=0.2, width=64, rays_per_sweep=16,
-                                                chunk_rays=64, val_windows=4, eval_every=20, patience=3,
-                                                max_steps=400),
-                   "medium": cls(chunk_rays=2048)}
-        if name not in presets:
-            raise ValueError(f"RendererConfig.preset: argument 'name' must be one of {sorted(presets)}, "
-                             f"got {name!r}")
-        return dataclasses.replace(presets[name], **overrides)
+        return named_preset(PRESETS, name, "RendererConfig.preset", **overrides)
 
     @property
     def max_depth(self) -> float:
@@ -75,6 +68,12 @@ class RendererConfig:
         for _ in self.conv_channels:
             length = (length - self.kernel) // self.stride + 1
         return length
+
+
+PRESETS = {"paper": RendererConfig(),
+           "small": RendererConfig(n_points=256, step=0.2, width=64, rays_per_sweep=16, chunk_rays=64, val_windows=4,
+                                   eval_every=20, patience=3, max_steps=400),
+           "medium": RendererConfig(chunk_rays=2048)}
 
 
 def inference_autocast(device) -> contextlib.AbstractContextManager:

@@ -6,14 +6,13 @@ import torch
 from torch import nn
 
 import uno_ext
+from uno.model.backbone import OUTPUT_BLOCKS, Backbone
+from uno.model.config import ModelConfig
+from uno.model.decoder import ImplicitDecoder
+from uno.model.fpn import FeaturePyramid
+from uno.model.msda import DeformableEncoder
+from uno.model.point_encoder import PointEncoder
 from uno_ext import checks as _checks
-
-from .backbone import OUTPUT_BLOCKS, Backbone
-from .config import ModelConfig
-from .decoder import ImplicitDecoder
-from .fpn import FeaturePyramid
-from .msda import DeformableEncoder
-from .point_encoder import PointEncoder
 
 PARTS = ("point_encoder", "backbone", "msda", "fpn", "decoder")
 

@@ -14,8 +14,8 @@ from typing import Dict, Mapping, Optional, Tuple, Union
 
 import torch
 
-from .config import PRESETS, ModelConfig
-from .uno import UnO
+from uno.model.config import PRESETS, ModelConfig
+from uno.model.uno import UnO
 
 FORMAT = "uno-weights"
 SHIPPED = "uno.checkpoints"

@@ -1,18 +1,14 @@
-"""uno.train: configs, the paper's optimizer and schedule, the BCE objective, checkpoints, DDP and
-the training loop.
-"""
+"""uno.train: the paper's optimizer and schedule, the BCE objective, the loss modes' batches, DDP and the
+training loop (``trainer``), and BEV fine-tuning (``bev``). Configs, checkpoints and builders live below, in
+``uno.loading``."""
 
-from .build import build_model, build_trainer, load_model
-from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from .config import TrainConfig, load_config, preset_names
-from .distributed import DistInfo, init_distributed, shutdown_distributed
-from .losses import class_hits, occupancy_bce
-from .schedule import lr_at, make_optimizer, make_scheduler
-from .trainer import Trainer, seed_everything
+from uno.train.build import LOSS_MODES, build_trainer
+from uno.train.distributed import DistInfo, init_distributed, shutdown_distributed
+from uno.train.losses import class_hits, occupancy_bce
+from uno.train.schedule import lr_at, make_optimizer, make_scheduler
+from uno.train.trainer import Trainer, seed_everything
 
 __all__ = [
-    "CheckpointError", "DistInfo", "TrainConfig", "Trainer", "build_model", "build_trainer",
-    "class_hits", "init_distributed", "load_checkpoint", "load_config", "load_model", "lr_at",
-    "make_optimizer", "make_scheduler", "occupancy_bce", "preset_names", "save_checkpoint",
-    "seed_everything", "shutdown_distributed",
+    "DistInfo", "LOSS_MODES", "Trainer", "build_trainer", "class_hits", "init_distributed", "lr_at",
+    "make_optimizer", "make_scheduler", "occupancy_bce", "seed_everything", "shutdown_distributed",
 ]

@@ -1,68 +1,22 @@
-"""From a :class:`TrainConfig` to the real parts: the UnO model, the dataset of windows, the
-pseudo-labelled batches, and a ready :class:`Trainer`; and back from a checkpoint to a model.
-"""
+"""From a :class:`TrainConfig` to a ready :class:`Trainer`: the model and dataset (``uno.loading.build``) and
+the batches and objective of the run's loss mode (``LOSS_MODES``)."""
 
-import dataclasses
-from pathlib import Path
-from typing import Optional, Union
+from typing import Optional
 
 import torch
 
 from uno.data.pseudo_labels import RAY_KEYS, pseudo_labels
-from uno.data.rays import clip_rays_to_roi
-from uno.model.renderer import RAY_OBJECTIVES, RendererConfig
-
-from .checkpoint import load_checkpoint
-from .config import DataSection, LossSection, ModelSection, TrainConfig, from_dict
-from .distributed import DistInfo
-from .trainer import Trainer, seed_everything
-
-
-def build_model(section: ModelSection) -> torch.nn.Module:
-    if section.architecture == "4docc":
-        from uno.model.occ4d import Occ4D, Occ4DConfig
-
-        return Occ4D(replace_nested(Occ4DConfig.preset(section.preset), section.overrides))
-    from uno.model import ModelConfig, UnO
-
-    return UnO(replace_nested(ModelConfig.preset(section.preset), section.overrides))
-
-
-def build_dataset(section: DataSection, seed: int) -> torch.utils.data.Dataset:
-    """The dataset of windows named by ``section``; synthetic logs are generated from ``seed``.
-
-    ``section.options`` holds fields of the dataset's config: for the synthetic world a ``preset``
-    and fields of ``SyntheticConfig`` (nested: ``{"window": {"horizon_s": 3.0}}``); for real data a
-    ``window`` mapping of ``WindowConfig`` fields and the adapter's other arguments.
-    """
-    from uno.data import av2, kitti, nuscenes
-    from uno.data.synthetic import SyntheticConfig, SyntheticDataset
-    from uno.data.windows import WindowConfig
-
-    options = dict(section.options)
-    if section.dataset == "synthetic":
-        base = SyntheticConfig.preset(options.pop("preset", "paper"))
-        dataset = SyntheticDataset(replace_nested(base, {**options, "seed": seed}))
-        if dataset.config.cache_dir:  # render once, up front, with the loader's worker count
-            dataset.fill_cache(workers=max(1, section.num_workers))
-        return dataset
-    if not section.root:
-        raise ValueError(f"config key 'data.root' must name the {section.dataset} folder")
-    adapters = {"av2": av2.Av2Dataset, "kitti": kitti.KittiDataset, "nuscenes": nuscenes.NuScenesDataset}
-    window = WindowConfig.preset(section.dataset, **options.pop("window", {}))
-    return adapters[section.dataset](section.root, cfg=window, **options)
-
-
-def replace_nested(config, overrides: dict):
-    """``dataclasses.replace`` that descends into dataclass fields given as mappings."""
-    values = {}
-    for name, value in overrides.items():
-        if not hasattr(config, name):
-            raise ValueError(f"{type(config).__name__} has no field '{name}'")
-        current = getattr(config, name)
-        values[name] = (replace_nested(current, value)
-                        if dataclasses.is_dataclass(current) and isinstance(value, dict) else value)
-    return dataclasses.replace(config, **values)
+from uno.data.rays import clip_rays_to_roi, sweep_period_s
+from uno.data.windows import EVAL_HORIZONS_S
+from uno.loading.build import build_dataset, build_model
+from uno.loading.config import LossSection, TrainConfig
+from uno.model.occ4d import Occ4D
+from uno.model.renderer import RendererConfig
+from uno.registry import Registry
+from uno.train.distributed import DistInfo
+from uno.train.occ4d_batch import RenderRayBatch
+from uno.train.ray_batch import RayObjective, RayObjectiveBatch
+from uno.train.trainer import Trainer, seed_everything
 
 
 class PseudoLabelBatch:
@@ -93,42 +47,32 @@ class PseudoLabelBatch:
         return inputs, torch.cat([y for _, y in drawn])
 
 
+def pseudo_label_objective(cfg: TrainConfig, model, dataset):
+    """UnO's BCE on pseudo-labels drawn along the rays (``loss.mode`` balanced or unbalanced): (make_batch,
+    None: the trainer's BCE)."""
+    return PseudoLabelBatch(cfg.loss, (model.cfg.x_range, model.cfg.y_range)), None
+
+
+def ray_objective(cfg: TrainConfig, model, dataset):
+    """A ray-objective baseline (``loss.mode`` depth_rendering or free_space_rendering): (make_batch, objective)."""
+    renderer = RendererConfig.preset(cfg.model.preset)
+    make_batch = RayObjectiveBatch(renderer, (model.cfg.x_range, model.cfg.y_range),
+                                   EVAL_HORIZONS_S[cfg.data.dataset], sweep_period_s(dataset))
+    return make_batch, RayObjective(cfg.loss.mode, renderer)
+
+
+LOSS_MODES = Registry("loss mode", {"balanced": pseudo_label_objective, "unbalanced": pseudo_label_objective,
+                                    "depth_rendering": ray_objective, "free_space_rendering": ray_objective})
+"""``loss.mode`` -> ``(cfg, model, dataset) -> (make_batch, objective or None)``."""
+
+
 def build_trainer(cfg: TrainConfig, dist_info: Optional[DistInfo] = None, resume: bool = False) -> Trainer:
+    """The trainer of ``cfg`` (``resume``: from the run folder's checkpoint), its model seeded first."""
     seed_everything(cfg.run.seed)  # before the model: its initialisation is part of the run
     model = build_model(cfg.model)
     dataset = build_dataset(cfg.data, cfg.run.seed)
-    objective = None
-    if cfg.model.architecture == "4docc":
-        from .occ4d_batch import RenderRayBatch
-
-        make_batch = RenderRayBatch(model.cfg)
-    elif cfg.loss.mode in RAY_OBJECTIVES:
-        from uno.data.rays import sweep_period_s
-        from uno.data.windows import EVAL_HORIZONS_S
-
-        from .ray_batch import RayObjective, RayObjectiveBatch
-
-        renderer = RendererConfig.preset(cfg.model.preset)
-        make_batch = RayObjectiveBatch(renderer, (model.cfg.x_range, model.cfg.y_range),
-                                       EVAL_HORIZONS_S[cfg.data.dataset], sweep_period_s(dataset))
-        objective = RayObjective(cfg.loss.mode, renderer)
+    if isinstance(model, Occ4D):  # the 4D-Occ-style model learns by rendering its rays, whatever loss.mode says
+        make_batch, objective = RenderRayBatch(model.cfg), None
     else:
-        make_batch = PseudoLabelBatch(cfg.loss, (model.cfg.x_range, model.cfg.y_range))
+        make_batch, objective = LOSS_MODES.get(cfg.loss.mode, "config key 'loss.mode'")(cfg, model, dataset)
     return Trainer(cfg, model, dataset, make_batch, dist_info=dist_info, resume=resume, objective=objective)
-
-
-def load_model(checkpoint: Union[str, Path], device: Union[str, torch.device] = "cpu") -> torch.nn.Module:
-    """The trained UnO of a training checkpoint, in eval mode on ``device``.
-
-    Query it with ``torch.sigmoid(model(points, points_batch, batch_size, queries))``: occupancy
-    probabilities at queries [B, Q, 4] (x, y, z metres in the ego frame, t seconds after the newest
-    history sweep) given the history points [P, 4].
-    """
-    return model_of(load_checkpoint(checkpoint), device)
-
-
-def model_of(state: dict, device: Union[str, torch.device] = "cpu") -> torch.nn.Module:
-    """The model of a checkpoint already read (``load_checkpoint``), in eval mode on ``device``."""
-    model = build_model(from_dict(TrainConfig, state["config"], "").model)
-    model.load_state_dict(state["model"])
-    return model.to(device).eval()

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 
+from uno.loading.device import pick_device
+
 
 @dataclass(frozen=True)
 class DistInfo:
@@ -23,17 +25,6 @@ class DistInfo:
     @property
     def enabled(self) -> bool:
         return self.world_size > 1
-
-
-def pick_device(name: str = "auto", local_rank: int = 0) -> torch.device:
-    """``auto`` is this process's GPU when CUDA is available, else the CPU."""
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda":
-        if not torch.cuda.is_available():
-            raise RuntimeError("run.device is 'cuda' but torch sees no CUDA device")
-        return torch.device("cuda", local_rank)
-    return torch.device(name)
 
 
 def init_distributed(device: str = "auto") -> DistInfo:

@@ -25,7 +25,7 @@ from typing import Tuple
 import torch
 import torch.distributed as dist
 
-from .distributed import DistInfo
+from uno.train.distributed import DistInfo
 
 
 class NonFiniteError(RuntimeError):

@@ -2,6 +2,7 @@
 
 import torch
 
+from uno.data import collate_windows
 from uno.model.occ4d import Occ4DConfig
 
 
@@ -14,8 +15,6 @@ class RenderRayBatch:
         self.cfg = cfg
 
     def __call__(self, samples: list, seeds: list, device: torch.device):
-        from uno.data import collate_windows
-
         cfg = self.cfg
         batch = collate_windows(samples)
         lower = torch.tensor([cfg.x_range[0], cfg.y_range[0], cfg.z_range[0]])

@@ -12,8 +12,9 @@ from typing import Sequence, Tuple
 import numpy as np
 import torch
 
+from uno.data import collate_windows
 from uno.data.rays import horizon_rays, pick_per_sweep
-from uno.model.renderer import RAY_OBJECTIVES, RendererConfig, in_roi, ray_queries, ray_objective
+from uno.model.renderer import RAY_OBJECTIVES, RendererConfig, in_roi, ray_objective, ray_queries
 
 
 class RayObjectiveBatch:
@@ -26,8 +27,6 @@ class RayObjectiveBatch:
         self.renderer, self.roi, self.horizons, self.period_s = renderer, roi, tuple(horizons), period_s
 
     def __call__(self, samples: list, seeds: list, device: torch.device):
-        from uno.data import collate_windows
-
         # The rays' geometry is worked out on ``device``: a window has ~4e5 rays, and CPU tensor ops on them in
         # the main process of several side-by-side trainings (each with intra-op threads) starve the GPU.
         picked = []

@@ -4,7 +4,7 @@ import math
 
 import torch
 
-from .config import OptimSection
+from uno.loading.config import OptimSection
 
 
 def lr_at(step: int, cfg: OptimSection) -> float:

@@ -4,6 +4,7 @@ run or are skipped (``optim.nonfinite``, :mod:`uno.train.nonfinite`).
 """
 
 import contextlib
+import random
 import time
 import warnings
 from pathlib import Path
@@ -18,17 +19,23 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 import uno_ext
-
-from .checkpoint import (CheckpointError, CheckpointWriteError, load_latest_checkpoint, rng_state,
-                         save_checkpoint, set_rng_state)
-from .config import TrainConfig
-from .distributed import DistInfo, all_reduce_sum, pick_device
-from .losses import class_hits, occupancy_bce
-from .nonfinite import NonFiniteError, NonFiniteGuard, grad_norm
-from .packing import pack_windows, unpack_windows
-from .profiling import StepProfiler
-from .sampler import StepBatchSampler
-from .schedule import lr_at, make_optimizer, make_scheduler
+from uno.loading.checkpoint import (
+    CheckpointError,
+    CheckpointWriteError,
+    load_latest_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
+from uno.loading.config import TrainConfig
+from uno.loading.device import pick_device
+from uno.train.distributed import DistInfo, all_reduce_sum
+from uno.train.losses import class_hits, occupancy_bce
+from uno.train.nonfinite import NonFiniteError, NonFiniteGuard, grad_norm
+from uno.train.packing import pack_windows, unpack_windows
+from uno.train.profiling import StepProfiler
+from uno.train.sampler import StepBatchSampler
+from uno.train.schedule import lr_at, make_optimizer, make_scheduler
 
 # make_batch(samples, seeds, device) -> (inputs, labels): turns a list of window dicts into the model's
 # inputs {"points", "points_batch", "batch_size", "queries" [B, Q, 4]} and bool labels [B, Q] (any
@@ -59,8 +66,6 @@ def mix_seed(*parts: int) -> int:
 
 def seed_everything(seed: int) -> None:
     """Seeds torch (CPU and CUDA), NumPy and Python's ``random``."""
-    import random
-
     torch.manual_seed(seed)
     np.random.seed(seed % 2**32)
     random.seed(seed)

@@ -11,7 +11,7 @@ matplotlib.use("Agg")  # files only; no display on training machines
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
-from .figures import save_figure  # noqa: E402
+from uno.viz.figures import save_figure  # noqa: E402
 
 
 def plot_bev_semantic(path: Union[str, Path], predicted: torch.Tensor, labels: torch.Tensor, grid,

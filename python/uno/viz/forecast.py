@@ -15,7 +15,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from .figures import save_figure  # noqa: E402
+from uno.viz.figures import save_figure  # noqa: E402
 
 
 def bev_queries(roi, cell: float, heights: Sequence[float], t: float) -> Tuple[torch.Tensor, Tuple[int, int]]:

@@ -9,7 +9,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .figures import save_figure  # noqa: E402
+from uno.viz.figures import save_figure  # noqa: E402
 
 
 def plot_pointcloud_forecast(path: Union[str, Path], clouds: Mapping[str, np.ndarray], times: Sequence[float],

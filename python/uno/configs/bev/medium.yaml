@@ -4,7 +4,7 @@
 # main evaluation grid (0.4 m, 80 m x 80 m, t = 0, 0.5, ..., 3 s). The data are medium.yaml's (the paper rig at
 # half its columns, the same sweep cache) on eight logs, ~1170 labelled windows: budgets 1, 10, 100, 1000, all.
 # The schedule is shorter than paper.yaml's (validation every 100 steps, patience 3, at most 1500 steps) so
-# that the 24 runs of `python -m uno.jobs.bev_results` fit a few GPU calls.
+# that the 24 runs of `uno bev-study` fit a few GPU calls.
 model:
   preset: medium
 data:

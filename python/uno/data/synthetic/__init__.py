@@ -1,9 +1,9 @@
 """The synthetic driving world, the default dataset (see :mod:`.world`)."""
 
-from .agents import CLASS_NAMES
-from .config import LidarConfig, SyntheticConfig, WorldConfig
-from .dataset import SyntheticDataset
-from .world import SyntheticWorld
+from uno.data.synthetic.agents import CLASS_NAMES
+from uno.data.synthetic.config import LidarConfig, SyntheticConfig, WorldConfig
+from uno.data.synthetic.dataset import SyntheticDataset
+from uno.data.synthetic.world import SyntheticWorld
 
 __all__ = ["CLASS_NAMES", "LidarConfig", "SyntheticConfig", "SyntheticDataset", "SyntheticWorld",
            "WorldConfig"]

@@ -13,9 +13,9 @@ from typing import List, Tuple
 
 import numpy as np
 
-from .config import WorldConfig
-from .primitives import BOX, CYLINDER, SPHEROID, Primitives
-from .roads import Road, clear_of_other_roads
+from uno.data.synthetic.config import WorldConfig
+from uno.data.synthetic.primitives import BOX, CYLINDER, SPHEROID, Primitives
+from uno.data.synthetic.roads import Road, clear_of_other_roads
 
 CLASS_NAMES = ("car", "truck", "bus", "pedestrian", "cyclist")
 CAR, TRUCK, BUS, PEDESTRIAN, CYCLIST = range(len(CLASS_NAMES))

@@ -1,4 +1,4 @@
-"""A folder of rendered synthetic sweeps: each sweep of a world is rendered once, then read back by
+"""Storage of rendered synthetic sweeps: each sweep of a world is rendered once, then read back by
 every later run and DataLoader worker (rendering is most of a window's cost at the paper rig).
 
 Layout: ``<root>/<key>/sweep_<k>.npz`` with the sweep's points, offsets, sensors, ray origins and hit
@@ -18,7 +18,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
-from ..log import Sweep
+from uno.data.log import Sweep
 
 FORMAT = 1  # bump when the renderer or the stored arrays change
 
@@ -74,47 +74,3 @@ class SweepCache:
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
             raise
-
-
-def _render_chunk(task) -> int:
-    """Renders (or finds) sweeps [start, stop) of world ``seed`` into the cache; returns the count."""
-    from .world import SyntheticWorld
-
-    seed, config, start, stop = task
-    world = SyntheticWorld(seed, dataclasses.replace(config, cache_sweeps=False))
-    for k in range(start, min(stop, world.n_sweeps)):
-        world.sweep(k)
-    return min(stop, world.n_sweeps) - start
-
-
-def fill(config, workers: int = 1, progress: bool = True) -> None:
-    """Renders every sweep of ``config``'s logs that ``config.cache_dir`` lacks, with ``workers``
-    processes (each world's missing sweeps are cut into chunks; a chunk builds its world once)."""
-    import multiprocessing
-
-    from tqdm import tqdm
-
-    from .world import SyntheticWorld
-
-    if not config.cache_dir:
-        raise ValueError("synthetic cache fill: field 'cache_dir' of the SyntheticConfig is not set")
-    n_sweeps = SyntheticWorld(config.seed, dataclasses.replace(config, cache_sweeps=False)).n_sweeps
-    tasks = []
-    for seed in range(config.seed, config.seed + config.logs):
-        cache = SweepCache(config.cache_dir, world_key(seed, config.world, config.lidar))
-        missing = [k for k in range(n_sweeps) if not cache.has(k)]
-        chunk = max(1, -(-len(missing) * config.logs // (4 * max(1, workers))))
-        tasks += [(seed, config, missing[j], missing[min(j + chunk, len(missing)) - 1] + 1)
-                  for j in range(0, len(missing), chunk)]
-    if not tasks:
-        return
-    bar = tqdm(total=sum(stop - start for _, _, start, stop in tasks), desc="render synthetic sweeps",
-               unit="sweep", disable=not progress)
-    if workers <= 1:
-        for task in tasks:
-            bar.update(_render_chunk(task))
-    else:
-        with multiprocessing.get_context("spawn").Pool(workers) as pool:
-            for n in pool.imap_unordered(_render_chunk, tasks):
-                bar.update(n)
-    bar.close()

@@ -3,7 +3,8 @@
 from dataclasses import dataclass, field, replace
 from typing import Optional, Tuple
 
-from ..windows import WindowConfig
+from uno.data.windows import WindowConfig
+from uno.registry import named_preset
 
 
 @dataclass
@@ -93,11 +94,11 @@ class SyntheticConfig:
     def preset(cls, name: str) -> "SyntheticConfig":
         """``paper``: AV2-like rig (2 x 32 beams, 1800 columns, ~100k points per sweep);
         ``small``: a light rig and short logs for CPU runs and tests."""
-        if name == "paper":
-            return cls()
-        if name == "small":
-            return cls(world=replace(WorldConfig(), duration_s=8.0),
-                       lidar=replace(LidarConfig(), beams=16, columns=500),
-                       window=WindowConfig(history=3, interval_s=0.3, horizon_s=1.0), logs=2,
-                       cache_sweeps=True)
-        raise ValueError(f"SyntheticConfig.preset: unknown preset {name!r} (paper, small)")
+        return named_preset(PRESETS, name, "SyntheticConfig.preset")
+
+
+PRESETS = {"paper": SyntheticConfig(),
+           "small": SyntheticConfig(world=replace(WorldConfig(), duration_s=8.0),
+                                    lidar=replace(LidarConfig(), beams=16, columns=500),
+                                    window=WindowConfig(history=3, interval_s=0.3, horizon_s=1.0), logs=2,
+                                    cache_sweeps=True)}

@@ -1,15 +1,18 @@
 """The default dataset: windows over several synthetic logs, with exact ground truth per window."""
 
+import dataclasses
+import multiprocessing
 from typing import Optional
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
-from ..windows import WindowDataset
-from .agents import CLASS_NAMES
-from .cache import fill
-from .config import SyntheticConfig
-from .world import SyntheticWorld
+from uno.data.synthetic.agents import CLASS_NAMES
+from uno.data.synthetic.cache import SweepCache, world_key
+from uno.data.synthetic.config import SyntheticConfig
+from uno.data.synthetic.world import SyntheticWorld
+from uno.data.windows import WindowDataset
 
 
 class SyntheticDataset(WindowDataset):
@@ -28,8 +31,8 @@ class SyntheticDataset(WindowDataset):
 
     def fill_cache(self, workers: int = 1, progress: bool = True) -> None:
         """Renders every sweep that ``config.cache_dir`` lacks, with ``workers`` processes, so that
-        training reads windows instead of rendering them (:func:`uno.data.synthetic.cache.fill`)."""
-        fill(self.config, workers, progress)
+        training reads windows instead of rendering them (:func:`fill_cache`)."""
+        fill_cache(self.config, workers, progress)
 
     def _to_world(self, index: int, queries):
         q = queries.detach().cpu().double().numpy() if torch.is_tensor(queries) else np.asarray(queries, np.float64)
@@ -53,3 +56,39 @@ class SyntheticDataset(WindowDataset):
         """bool [N]: is each query inside the box of a moving agent at its time."""
         world, xyz, t = self._to_world(index, queries)
         return self._like(world.moving(xyz, t), queries)
+
+
+def _render_chunk(task) -> int:
+    """Renders (or finds) sweeps [start, stop) of world ``seed`` into the cache; returns the count."""
+    seed, config, start, stop = task
+    world = SyntheticWorld(seed, dataclasses.replace(config, cache_sweeps=False))
+    for k in range(start, min(stop, world.n_sweeps)):
+        world.sweep(k)
+    return min(stop, world.n_sweeps) - start
+
+
+def fill_cache(config: SyntheticConfig, workers: int = 1, progress: bool = True) -> None:
+    """Renders every sweep of ``config``'s logs that ``config.cache_dir`` lacks, with ``workers``
+    processes (each world's missing sweeps are cut into chunks; a chunk builds its world once)."""
+    if not config.cache_dir:
+        raise ValueError("synthetic cache fill: field 'cache_dir' of the SyntheticConfig is not set")
+    n_sweeps = SyntheticWorld(config.seed, dataclasses.replace(config, cache_sweeps=False)).n_sweeps
+    tasks = []
+    for seed in range(config.seed, config.seed + config.logs):
+        cache = SweepCache(config.cache_dir, world_key(seed, config.world, config.lidar))
+        missing = [k for k in range(n_sweeps) if not cache.has(k)]
+        chunk = max(1, -(-len(missing) * config.logs // (4 * max(1, workers))))
+        tasks += [(seed, config, missing[j], missing[min(j + chunk, len(missing)) - 1] + 1)
+                  for j in range(0, len(missing), chunk)]
+    if not tasks:
+        return
+    bar = tqdm(total=sum(stop - start for _, _, start, stop in tasks), desc="render synthetic sweeps",
+               unit="sweep", disable=not progress)
+    if workers <= 1:
+        for task in tasks:
+            bar.update(_render_chunk(task))
+    else:
+        with multiprocessing.get_context("spawn").Pool(workers) as pool:
+            for n in pool.imap_unordered(_render_chunk, tasks):
+                bar.update(n)
+    bar.close()

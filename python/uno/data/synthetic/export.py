@@ -8,22 +8,20 @@ index being unknown; offset_ns int32), ``city_SE3_egovehicle.feather``,
 ``calibration/egovehicle_SE3_sensor.feather`` and ``annotations.feather`` (synthetic classes mapped
 to AV2 categories by :data:`AV2_CATEGORY`).
 
-    python -m uno.data.synthetic.export --out /data/synthetic_av2 --logs 4 --preset paper
+``tools/export_synthetic.py`` writes them from the command line.
 """
 
-import argparse
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.feather as feather
 from tqdm import tqdm
 
-from ..av2 import AV2_LIDARS, POSE_COLUMNS
-from ..transforms import matrix_to_quat
-from .agents import CLASS_NAMES
-from .world import SyntheticWorld
+from uno.data.av2 import AV2_LIDARS, POSE_COLUMNS
+from uno.data.synthetic.agents import CLASS_NAMES
+from uno.data.synthetic.world import SyntheticWorld
+from uno.data.transforms import matrix_to_quat
 
 AV2_CATEGORY = {"car": "REGULAR_VEHICLE", "truck": "BOX_TRUCK", "bus": "BUS", "pedestrian": "PEDESTRIAN",
                 "cyclist": "BICYCLIST"}
@@ -67,21 +65,3 @@ def write_av2_log(world: SyntheticWorld, root, progress: bool = False) -> Path:
             "offset_ns": np.round(sw.offset_s.astype(np.float64) * 1e9).astype(np.int32)}),
             out / "sensors" / "lidar" / f"{sw.timestamp_ns}.feather")
     return out
-
-
-def main(argv: Optional[list] = None) -> None:
-    from .config import SyntheticConfig
-
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", required=True, help="folder to write the logs into")
-    p.add_argument("--preset", default="paper", help="SyntheticConfig preset (paper, small)")
-    p.add_argument("--logs", type=int, default=4)
-    p.add_argument("--seed", type=int, default=0)
-    a = p.parse_args(argv)
-    config = SyntheticConfig.preset(a.preset)
-    for i in range(a.logs):
-        print(write_av2_log(SyntheticWorld(a.seed + i, config), a.out, progress=True))
-
-
-if __name__ == "__main__":
-    main()

@@ -5,9 +5,9 @@ from typing import List
 
 import numpy as np
 
-from .config import WorldConfig
-from .primitives import BOX, CYLINDER, SPHEROID, Primitives
-from .roads import Road, clear_of_other_roads
+from uno.data.synthetic.config import WorldConfig
+from uno.data.synthetic.primitives import BOX, CYLINDER, SPHEROID, Primitives
+from uno.data.synthetic.roads import Road, clear_of_other_roads
 
 SIDEWALK_SEGMENT_M = 8.0
 

@@ -11,9 +11,16 @@ from typing import Tuple
 
 import numpy as np
 
-from ..log import Sweep, make_sweep
-from .config import LidarConfig
-from .primitives import SPHEROID, planar_hits, posed, prism_beam_hits, ragged_arange, spheroid_beam_hits
+from uno.data.log import Sweep, make_sweep
+from uno.data.synthetic.config import LidarConfig
+from uno.data.synthetic.primitives import (
+    SPHEROID,
+    planar_hits,
+    posed,
+    prism_beam_hits,
+    ragged_arange,
+    spheroid_beam_hits,
+)
 
 GROUND = -2  # hit label of ground returns; static solids are -1, agents their index
 

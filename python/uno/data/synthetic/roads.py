@@ -10,7 +10,7 @@ from typing import List
 
 import numpy as np
 
-from .config import WorldConfig
+from uno.data.synthetic.config import WorldConfig
 
 SAMPLE_M = 2.0  # spacing of centreline samples
 

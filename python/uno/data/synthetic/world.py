@@ -9,16 +9,16 @@ from typing import Optional, Tuple
 
 import numpy as np
 
-from ..log import Boxes, Log, PoseTrajectory
-from ..transforms import se3
-from ..windows import sweep_origins
-from .agents import CLASS_NAMES, MOVING_SPEED, Trajectories, make_agents
-from .cache import SweepCache, world_key
-from .config import SyntheticConfig
-from .layout import make_static
-from .lidar import LidarRig, render_sweep
-from .primitives import BOX, Primitives, inside, posed, ragged_arange
-from .roads import make_roads
+from uno.data.log import Boxes, Log, PoseTrajectory
+from uno.data.synthetic.agents import CLASS_NAMES, MOVING_SPEED, Trajectories, make_agents
+from uno.data.synthetic.cache import SweepCache, world_key
+from uno.data.synthetic.config import SyntheticConfig
+from uno.data.synthetic.layout import make_static
+from uno.data.synthetic.lidar import LidarRig, render_sweep
+from uno.data.synthetic.primitives import BOX, Primitives, inside, posed, ragged_arange
+from uno.data.synthetic.roads import make_roads
+from uno.data.transforms import se3
+from uno.data.windows import sweep_origins
 
 CELL_M = 4.0  # spatial bucket of the oracle
 BIN_S = 0.5  # temporal bucket of the oracle

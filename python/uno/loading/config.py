@@ -14,6 +14,10 @@ from typing import Iterable, Union
 
 import yaml
 
+from uno.loading.registries import ARCHITECTURES, DATASETS
+from uno.model.renderer import RAY_OBJECTIVES
+from uno_ext.sampler import MODES as SAMPLING_MODES
+
 
 @dataclass
 class ModelSection:
@@ -102,13 +106,13 @@ class TrainConfig:
 
 
 CHOICES = {
-    ("model", "architecture"): ("uno", "4docc"),
-    ("loss", "mode"): ("balanced", "unbalanced", "depth_rendering", "free_space_rendering"),
+    ("model", "architecture"): tuple(ARCHITECTURES),
+    ("loss", "mode"): SAMPLING_MODES + RAY_OBJECTIVES,  # the keys of uno.train.objectives.LOSS_MODES
     ("optim", "nonfinite"): ("stop", "skip"),
     ("run", "precision"): ("auto", "bf16", "fp32"),
     ("run", "device"): ("auto", "cpu", "cuda"),
     ("run", "compile"): ("auto", "compiled", "eager"),
-    ("data", "dataset"): ("synthetic", "av2", "kitti", "nuscenes"),
+    ("data", "dataset"): tuple(DATASETS),
 }
 AT_LEAST_ONE = {("data", "batch_size"), ("optim", "accumulation"), ("optim", "total_steps")}
 

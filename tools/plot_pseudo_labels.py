@@ -1,6 +1,6 @@
 """The BEV picture of UnO's pseudo-labels on the first window of an AV2 root.
 
-    python -m uno.viz.pseudo_labels --root /work/shared/data/av2_sensor_sample --out y.png
+    python tools/plot_pseudo_labels.py --root /work/shared/data/av2_sensor_sample --out y.png
 """
 
 import argparse
@@ -9,8 +9,7 @@ from typing import Optional
 from uno.data.av2 import Av2Dataset
 from uno.data.pseudo_labels import pseudo_labels
 from uno.data.windows import WindowConfig
-
-from .bev import plot_pseudo_labels
+from uno.viz.bev import plot_pseudo_labels
 
 
 def main(argv: Optional[list] = None) -> None:
@@ -33,6 +32,7 @@ def main(argv: Optional[list] = None) -> None:
     plot_pseudo_labels(sample, q[0], lab[0], a.out)
     print(f"{a.out}: {int(lab.sum())} positives, {int((~lab).sum())} negatives from "
           f"{len(sample['rays_time'])} rays of {sample['meta']['log_id']}")
+
 
 
 if __name__ == "__main__":

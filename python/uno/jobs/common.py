@@ -1,0 +1,28 @@
+"""What the jobs share: the held-out split's seeds, the world models of the benchmark and the loss mode each
+trains with, and the training config of a model file as an evaluation reads it."""
+
+from pathlib import Path
+from typing import Sequence, Union
+
+from uno.loading.config import TrainConfig, apply_override, from_dict
+from uno.loading.models import load_world_model
+
+HELD_OUT_SEED_OFFSET = 10_000  # held-out synthetic logs: seeds training seed + 10 000 + i, which no training log uses
+RAYTRACING_VOXEL = 0.2  # metres: the RayTracing baseline's voxel
+BASELINES = ("Unbalanced UnO", "Free-Space-Rendering", "Depth-Rendering")
+LOSS_MODE = {"UnO": "balanced", "Unbalanced UnO": "unbalanced", "Free-Space-Rendering": "free_space_rendering",
+             "Depth-Rendering": "depth_rendering"}  # each world model's `uno train` loss.mode
+BASELINE_FOLDER = {"Unbalanced UnO": "unbalanced_uno", "Free-Space-Rendering": "free_space_rendering",
+                   "Depth-Rendering": "depth_rendering"}
+
+
+def eval_config(checkpoint: Union[str, Path], overrides: Sequence[str] = ()) -> TrainConfig:
+    """The training config of a world model file (checkpoint or weights, ``load_world_model``) with
+    ``overrides`` of its data or run sections; an override of ``model.*`` is refused (the model is the file's)."""
+    tree = load_world_model(checkpoint).config.to_dict()
+    for item in overrides:
+        if item.startswith("model."):
+            raise ValueError(f"override '{item}': the model is the checkpoint's ({checkpoint}); overrides may "
+                             f"not change it")
+        apply_override(tree, item)
+    return from_dict(TrainConfig, tree, "")
