@@ -20,10 +20,10 @@ install: $(STAMP)
 # `make test` leaves out the tests marked slow (long end-to-end and compile runs) and says how many;
 # `make test-slow` runs those; CI (.ci/run) runs both.
 test: $(STAMP)
-	$(PY) -m pytest -q -n $(TEST_WORKERS) -m "not slow" tests
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist worksteal -m "not slow" tests
 
 test-slow: $(STAMP)
-	$(PY) -m pytest -q -n $(TEST_WORKERS) -m slow tests
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist worksteal -m slow tests
 
 demo: $(STAMP)
 	$(VENV)/bin/uno demo --out runs/demo

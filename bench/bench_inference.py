@@ -10,7 +10,7 @@ eval mode.
 Grid (``--grid``), centred on the ego vehicle and clipped to the model's ROI (the small preset's
 40 m ROI keeps a 32 m square):
   issue     140 m x 140 m at 0.4 m (350 x 350) at t = 0, 0.5, ..., 3.0 s: 857,500 queries, the grid
-            of issue 12's goal (the appendix's extent at the main text's resolution and times);
+            of the latency goal (the appendix's extent at the main text's resolution and times);
   main      the paper's main-text BEV grid, 80 m x 80 m at 0.4 m (200 x 200), t = 0, 0.5, ..., 3.0 s;
   appendix  the paper's appendix grid, 140 m x 140 m at 0.2 m (700 x 700), t = 0, 0.6, ..., 3.0 s.
 One query per cell and time, at z = ``--height`` (1.0 m): the paper's BEV head queries (x, y, t)
@@ -24,7 +24,7 @@ the model cannot be captured): the row then says why and the other modes still r
 is first checked against eager float32: the RMS difference of its logits over the grid, relative
 to the spread (standard deviation) of the eager logits, must stay under MAX_RELATIVE_ERROR
 (bf16 gives a few per cent with fresh weights; decoding a wrong map gives more than 1); then timed: encode, decode and end to end, median of ``--repeats`` synchronized runs;
-decode queries/s = queries / decode time. Goal (issue 12, H100): end to end <= 25 ms, decode
+decode queries/s = queries / decode time. Goal (H100): end to end <= 25 ms, decode
 >= 3e8 queries/s.
 
     python bench/bench_inference.py [--preset paper|small] [--device cuda|cpu] [--grid issue]

@@ -1,6 +1,6 @@
 """Input pipeline rate: training windows per second that one data-loader worker assembles (one thread, as the
 trainer's workers run), for the synthetic world read back from its disk cache and for the same logs written
-in the Argoverse 2 layout and read from disk, and the workers each needs to feed issue 12's goals: the paper
+in the Argoverse 2 layout and read from disk, and the workers each needs to feed the trainer's throughput goals: the paper
 preset at 15 steps/s of batch 1, the small preset at 60 steps/s of batch 2.
 
 The logs are rendered once into a temporary folder (not timed in the rate), then ``--windows`` windows spread
@@ -24,7 +24,7 @@ from uno.data.synthetic import SyntheticConfig, SyntheticDataset, SyntheticWorld
 from uno.data.synthetic.export import write_av2_log
 from uno.data.windows import spread_indices
 
-GOALS = {"paper": 15 * 1, "small": 60 * 2}  # windows/s: steps/s x windows per step (issue 12)
+GOALS = {"paper": 15 * 1, "small": 60 * 2}  # windows/s: steps/s x windows per step (the trainer's goals)
 
 
 def window_ms(dataset, indices, repeats: int) -> float:

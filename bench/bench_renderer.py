@@ -7,8 +7,8 @@ window's Z is encoded once; then ``--rays`` (times ``--scale``) horizontal rays 
 as ``uno eval`` reads them (``uno.eval.baselines``: inference mode, bf16 autocast on CUDA, ``chunk_rays``
 rays per decoder call, only in-ROI samples decoded), each chunk size of ``CHUNKS``; then the learned renderer
 at the largest chunk once more with the decoder through ``torch.compile(dynamic=True)`` (``--no-compile``
-skips it; its depths must match the eager ones first). Before timing, two chunk sizes must agree. Goal
-(issue 13): >= 2e5 rays/s for the learned renderer and the thresholds at the paper preset on one H100.
+skips it; its depths must match the eager ones first). Before timing, two chunk sizes must agree. Goal:
+>= 2e5 rays/s for the learned renderer and the thresholds at the paper preset on one H100.
 Run: ``python bench/bench_renderer.py --device cuda`` (after installing the package)
 """
 

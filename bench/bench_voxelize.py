@@ -151,7 +151,7 @@ def main() -> None:
                      if args.uno_reference else None)
             table.add(f"{name} {label}", size, ours, ref, bytes_moved(inputs, out_dtype, backward),
                       note=f"vs {how} (fp32 sums, bincount)", uno_reference_s=extra)
-        del grad
+        grad = None  # frees it before the next dtype's; the closures above are done with it
     print(f"voxelize_scatter on {describe(device)}, torch {torch.__version__}")
     table.print(args.markdown)
 

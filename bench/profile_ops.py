@@ -20,7 +20,6 @@ import uno_ext  # noqa: E402
 from bench_gather import decoder_case, forward_backward_of, msda_case  # noqa: E402
 from bench_msda import HEAD_CHANNELS, HEADS, PAPER_LEVELS, POINTS  # noqa: E402
 from bench_msda import forward_backward_of as msda_forward_backward_of  # noqa: E402
-from bench_render import STEP  # noqa: E402
 from bench_render import forward_backward as render_forward_backward  # noqa: E402
 from common import timeit  # noqa: E402
 from test_render import render_inputs  # noqa: E402

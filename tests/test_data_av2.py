@@ -124,7 +124,7 @@ def test_no_logs_is_a_clear_error(tmp_path):
         Av2Dataset(tmp_path)
 
 
-# --- issue 14: pose gaps, box rotations, short logs, corrupt returns ---------------------------
+# --- pose gaps, box rotations, short logs, corrupt returns ---------------------------
 
 def _write_poses(dst, keep):
     path = dst / "city_SE3_egovehicle.feather"

@@ -1,4 +1,4 @@
-"""Trainer faults (issue 14): a corrupt newest checkpoint, non-finite losses and gradients, a disk
+"""Trainer faults: a corrupt newest checkpoint, non-finite losses and gradients, a disk
 that fills up while a checkpoint is written. Each fails loudly or recovers, never silently."""
 
 import errno

@@ -4,15 +4,18 @@
 # trained on one GPU on 32 synthetic logs (the demo's CPU run has 8), batch 4. Run from the repository root
 # with the package installed (CUDA build: UNO_WITH_CUDA=ON pip install --no-build-isolation .):
 #   bash docs/reference/train.sh [RUN_DIR] [WEIGHTS]
-# STEPS (default 2500) sets the schedule (warm-up 2% of it, as the paper's); WORKERS the data processes;
+# The defaults are the shipped weights' schedule (python/uno/checkpoints/uno_small.txt): STEPS 1500 (warm-up
+# 2% of it, as the paper's), WORKERS 3 data processes. The weights go to RUN_DIR/uno_small.safetensors unless
+# WEIGHTS names a file; REPLACE=1 writes them over the shipped file instead.
 # LIMIT (seconds) stops the training early: the last checkpoint (every 250 steps) is exported all the same,
 # and the provenance's `steps` says which step it is.
 # COMMIT names the source commit where the tree is not a git checkout.
 set -euo pipefail
 RUN=${1:-runs/reference}
-WEIGHTS=${2:-python/uno/checkpoints/uno_small.safetensors}
-STEPS=${STEPS:-2500}
-WORKERS=${WORKERS:-4}
+SHIPPED=python/uno/checkpoints/uno_small.safetensors
+WEIGHTS=${2:-$([ "${REPLACE:-0}" = 1 ] && echo "$SHIPPED" || echo "$RUN/uno_small.safetensors")}
+STEPS=${STEPS:-1500}
+WORKERS=${WORKERS:-3}
 PY=${PY:-python}
 UNO=${UNO:-uno}  # the installed command (a venv's bin/uno)
 ARGS=(--config small --out "$RUN" --resume data.batch_size=4 "data.num_workers=$WORKERS" data.options.logs=32

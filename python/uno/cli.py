@@ -460,6 +460,7 @@ VERBS: Dict[str, Verb] = {
 # ------------------------------------------------------------------------------------------------ face
 
 def parser() -> argparse.ArgumentParser:
+    """The ``uno`` argument parser: one subcommand per entry of ``VERBS``, its ``func`` the verb's run."""
     p = _Parser(prog="uno", description="UnO: unsupervised 4D occupancy world model")
     p.add_argument("--debug", action="store_true", help="show the traceback of an error (or UNO_DEBUG=1)")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser, metavar="{" + ",".join(VERBS) + "}")

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU results run of issue 15 (BEV semantic occupancy, python/uno/configs/bev/medium.yaml): the four medium
+# The GPU results run of the BEV study (BEV semantic occupancy, python/uno/configs/bev/medium.yaml): the four medium
 # world models of docs/results/synthetic_medium (UnO, Unbalanced UnO, Free-Space- and Depth-Rendering: 1500
 # steps of batch 1, same data and schedule) are the pre-trainings; on one GPU, side by side, UnO fine-tuned and
 # frozen, ImplicitO and MP3 from scratch at 1, 10, 100, 1000 and all labelled frames (Fig. 3), and each

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Table 2's BEV columns at CPU size (issue 15; not its GPU results run): the four pre-training procedures
+# Table 2's BEV columns at CPU size (not the GPU results run): the four pre-training procedures
 # (UnO, Unbalanced UnO, Free-Space-Rendering, Depth-Rendering) trained the same way on the CPU (small preset,
 # STEPS steps of batch 4 on the 32 synthetic logs of the reference weights, seed 0), each fine-tuned with the
 # encoder frozen on 100 labelled frames as run.sh's runs are (<= 600 steps, early stopping), evaluated on

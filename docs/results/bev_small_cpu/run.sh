@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# A CPU-sized BEV run (issue 15, not its GPU results run): the shipped `uno_small` reference weights (small
+# A CPU-sized BEV run (not the GPU results run): the shipped `uno_small` reference weights (small
 # preset, trained on an H200: python/uno/checkpoints/uno_small.txt) fine-tuned (all weights, and "frozen":
 # encoder frozen) on BUDGETS labelled frames of the small preset's synthetic logs, beside ImplicitO and MP3
 # trained from scratch on the same labels, every run capped at STEPS steps with early stopping (validation

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU results run of issue 13: the medium preset (python/uno/configs/medium.yaml: the paper's region, F,
+# The GPU results run of the point cloud study: the medium preset (python/uno/configs/medium.yaml: the paper's region, F,
 # layer counts, decoder and renderer at a 0.3125 m voxel) on one GPU, one stage per device call (a call's
 # machine is bare: every stage installs the package and ends with whole files in OUT). Run from the
 # repository root:  bash docs/results/synthetic_medium/run.sh STAGE [OUT]      (OUT default runs/synthetic_medium)

@@ -111,6 +111,7 @@ class PoseTrajectory:
 
     @property
     def range_ns(self) -> Tuple[int, int]:
+        """(first, last) pose timestamps, integer nanoseconds."""
         return int(self.timestamps_ns[0]), int(self.timestamps_ns[-1])
 
     def interpolate(self, t_ns) -> Tuple[np.ndarray, np.ndarray]:
@@ -215,6 +216,7 @@ class Log:
         return len(self.sweep_timestamps_ns)
 
     def sweep(self, i: int) -> Sweep:
+        """Sweep ``i``, loaded now by ``load_sweep``."""
         return self.load_sweep(int(i))
 
     @property

@@ -57,12 +57,15 @@ class NuScenesTables:
         self.class_names = tuple(r["name"] for r in self.tables["category"])
 
     def get(self, table: str, token: str) -> Dict:
+        """The record of ``table`` with ``token``; ValueError naming both when there is none."""
         try:
             return self.by_token[table][token]
         except KeyError:
             raise ValueError(f"{self.root}: {table}.json has no record with token {token}") from None
 
     def scene_log(self, scene: Dict) -> Log:
+        """A scene record as a Log of its LIDAR_TOP sweeps (ego frame, timestamps us -> ns), ego poses
+        and key-frame boxes."""
         samples = {r["token"] for r in self.tables["sample"] if r["scene_token"] == scene["token"]}
         lidar = {r["token"] for r in self.tables["sensor"] if r["channel"] == CHANNEL}
         data = sorted((r for r in self.tables["sample_data"] if r["sample_token"] in samples

@@ -156,6 +156,7 @@ class WindowStore:
         return self.directory / f"window_{index}_{self.tag}.json"
 
     def load(self, index: int) -> Optional[Dict]:
+        """Window ``index``'s saved frames, or None when missing, unreadable or of another key."""
         try:
             record = json.loads(self._path(index).read_text())
         except (OSError, ValueError):
@@ -166,6 +167,7 @@ class WindowStore:
         return record["frames"]
 
     def save(self, index: int, frames: Dict) -> None:
+        """Writes window ``index``'s frames under this key (whole, then renamed into place)."""
         self.directory.mkdir(parents=True, exist_ok=True)
         path = self._path(index)
         partial = path.with_suffix(".partial")

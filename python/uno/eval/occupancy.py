@@ -30,6 +30,8 @@ from uno.data.rays import clip_rays_to_roi
 
 @dataclass
 class OccupancyEvalConfig:
+    """Settings of the held-out occupancy protocol (module docstring): times, queries, labels' margins."""
+
     times: Tuple[float, ...] = (0.0, 1.0, 2.0, 3.0)  # seconds after the newest history sweep
     queries_per_time: int = 50_000  # per window and time
     sweep_duration: float = 0.1  # s: rays emitted in [t, t + this) belong to the sweep at t

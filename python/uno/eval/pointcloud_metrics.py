@@ -352,9 +352,9 @@ class MetricAccumulator:
     """Streams per-frame metrics and reports them per horizon and averaged over all frames.
 
     ``add`` every frame, with None for a frame that had no scored ray (counted as ``empty``, never
-    averaged, never dropped silently); ``metrics`` the keys averaged; ``summary`` gives {"per_horizon": {horizon: {metric: mean, "frames": n,
-    "empty": m}}, "average": {metric: mean, "frames": n, "empty": m}} (a mean is None where no frame was
-    scored).
+    averaged, never dropped silently); ``metrics`` the keys averaged; ``summary`` gives
+    {"per_horizon": {horizon: {metric: mean, "frames": n, "empty": m}}, "average": {metric: mean,
+    "frames": n, "empty": m}} (a mean is None where no frame was scored).
     """
 
     metrics: Sequence[str] = METRICS
@@ -363,6 +363,7 @@ class MetricAccumulator:
     empty: Dict[str, int] = field(default_factory=dict)
 
     def add(self, horizon: str, metrics: Optional[Dict[str, float]]) -> None:
+        """Adds one frame's metrics at ``horizon``; None counts the frame as empty."""
         bucket = self.sums.setdefault(horizon, {k: 0.0 for k in self.metrics})
         self.counts.setdefault(horizon, 0)
         if metrics is None:
@@ -373,6 +374,7 @@ class MetricAccumulator:
         self.counts[horizon] += 1
 
     def summary(self) -> Dict[str, Dict]:
+        """Per-horizon and overall means with frame counts (class docstring); ValueError if nothing was added."""
         if not self.sums:
             raise ValueError("no frame was scored")
 

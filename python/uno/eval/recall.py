@@ -52,6 +52,8 @@ scores in [SCORE_BINS[k], SCORE_BINS[k + 1]), the last bin also 1.0."""
 
 @dataclass
 class RecallConfig:
+    """Settings of the Recall@precision protocol (module docstring): times (s after t'), grid, precision."""
+
     times: Tuple[float, ...] = (0.6, 1.2, 1.8, 2.4, 3.0)  # seconds after t'
     grid: EvalGrid = field(default_factory=EvalGrid)
     precision: float = 0.7
@@ -143,6 +145,8 @@ def window_points(sample: Dict, cfg: RecallConfig, device: torch.device, where: 
 
 @dataclass
 class OperatingPoint:
+    """The threshold found by ``threshold_at_precision`` and the precision and recall there."""
+
     threshold: Optional[float]  # None when no threshold reaches the precision
     precision: float  # at the threshold (the best precision of any threshold when not reached)
     recall: float  # of all positives at the threshold (0 when not reached)

@@ -43,11 +43,13 @@ class EvalGrid:
 
     @property
     def lower(self) -> Tuple[float, float, float]:
+        """(x, y, z) of the grid's lower corner, metres in the ego frame."""
         nx, ny, _ = self.shape
         return (-nx * self.voxel / 2, -ny * self.voxel / 2, float(self.z_range[0]))
 
     @property
     def cells(self) -> int:
+        """Number of cells, nx * ny * nz."""
         nx, ny, nz = self.shape
         return nx * ny * nz
 

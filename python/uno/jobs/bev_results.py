@@ -160,6 +160,19 @@ def report(out: Path) -> Dict:
         r["mAP_difference_to_uno"] = _difference(ablation_windows, label, "UnO")
     result = {"fig3": rows, "table2_bev": ablation}
     (out / "bev_results.json").write_text(json.dumps(result, indent=2))
+    md = report_markdown(result)
+    (out / "bev_results.md").write_text(md)
+    plot_label_curve(out / "fig3_bev_map.png", {label: [(r["frames"], r["mAP"]) for r in rs]
+                                                 for label, rs in rows.items()},
+                     title="BEV semantic occupancy, synthetic held-out logs")
+    print(md)
+    return result
+
+
+def report_markdown(result: Dict) -> str:
+    """``bev_results.md`` of a report's JSON (``{"fig3": {method: [rows]}, "table2_bev": {pre-training: row}}``):
+    the Fig. 3-shaped table and Table 2's BEV columns, with the paired intervals."""
+    rows, ablation = result["fig3"], result["table2_bev"]
     lines = ["# BEV semantic occupancy (synthetic held-out logs)", "",
              "## mAP / Soft-IoU against labelled frames (Fig. 3 shape)", "",
              "| method | labelled frames | mAP | mAP - UnO's [95%] | Soft-IoU | best step | steps run | "
@@ -179,12 +192,7 @@ def report(out: Path) -> Dict:
     lines += ["", "Intervals: paired bootstrap over the evaluated windows (1000 resamples, "
               "`uno.eval.bev_metrics.paired_bootstrap`), against UnO fine-tuned at the same budget (Fig. 3) or "
               "UnO's pre-training (Table 2); percentage points; '-' for UnO itself or runs on other windows."]
-    (out / "bev_results.md").write_text("\n".join(lines) + "\n")
-    plot_label_curve(out / "fig3_bev_map.png", {label: [(r["frames"], r["mAP"]) for r in rs]
-                                                 for label, rs in rows.items()},
-                     title="BEV semantic occupancy, synthetic held-out logs")
-    print("\n".join(lines))
-    return result
+    return "\n".join(lines) + "\n"
 
 
 def _difference(scored: Dict[str, tuple], label: str, reference: str) -> Optional[List[float]]:
@@ -239,6 +247,7 @@ PLAN = ([("pretrain", m) for m in PRETRAIN] + [("finetune", m) for m in FINETUNE
 
 
 def run_stage(stage: str, method: Optional[str], a, out: Path, deadline: Optional[float], datasets: dict) -> None:
+    """Runs one stage of ``PLAN``: pre-train ``method``, its fine-tuning or ablation runs, or the report."""
     if stage == "pretrain":
         print(pretrain(method, out, a.pretrain_config, a.pretrain_override, deadline))
     elif stage in ("finetune", "ablation"):

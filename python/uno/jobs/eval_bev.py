@@ -50,9 +50,11 @@ class BevGrid:
 
     @property
     def side(self) -> int:
+        """Cells per side of the square."""
         return round(2 * self.half / self.cell)
 
     def describe(self) -> str:
+        """One line naming the grid, its cell and extent (m) and times (s)."""
         return (f"grid '{self.name}': {self.cell:g} m cells over {2 * self.half:g} m x {2 * self.half:g} m "
                 f"around the ego at t = {', '.join(format(t, 'g') for t in self.times)} s")
 
@@ -65,6 +67,7 @@ GRIDS = {
 
 
 def grid_named(name: str) -> BevGrid:
+    """The grid of ``GRIDS`` called ``name``; ValueError listing the names otherwise."""
     if name not in GRIDS:
         raise ValueError(f"argument 'grid' must be one of {sorted(GRIDS)}, got {name!r}")
     return GRIDS[name]

@@ -34,6 +34,7 @@ class EncodeDecode(nn.Module):
         self.model = model
 
     def forward(self, points: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
+        """One window's points [P, 4] and queries [1, Q, 4] -> the model's logits [1, Q]."""
         batch = torch.zeros(points.shape[0], dtype=torch.int64, device=points.device)
         return self.model.decode(self.model.encode(points, batch, 1), queries)
 

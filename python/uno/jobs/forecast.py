@@ -41,6 +41,8 @@ class ForecastError(ValueError):
 
 @dataclasses.dataclass
 class ForecastOptions:
+    """Settings of ``run_forecast``: windows, times (s after t'), BEV cell and height band (m), read-out."""
+
     windows: int = 4
     times: Optional[Tuple[float, ...]] = None  # s after t'; None: the dataset's HORIZONS
     resolution: Optional[float] = None  # BEV cell (m); None: two voxels of the model's BEV grid

@@ -95,6 +95,8 @@ class RunSection:
 
 @dataclass
 class TrainConfig:
+    """A training run's whole configuration, one dataclass per YAML section."""
+
     model: ModelSection = field(default_factory=ModelSection)
     data: DataSection = field(default_factory=DataSection)
     loss: LossSection = field(default_factory=LossSection)
@@ -102,6 +104,7 @@ class TrainConfig:
     run: RunSection = field(default_factory=RunSection)
 
     def to_dict(self) -> dict:
+        """The config as nested plain dicts (as the YAML reads)."""
         return dataclasses.asdict(self)
 
 

@@ -73,6 +73,7 @@ class FinetuneConfig:
                              f"scratch: only 'all' makes sense")
 
     def to_dict(self) -> dict:
+        """The config as nested plain dicts (as the YAML reads)."""
         return dataclasses.asdict(self)
 
 

@@ -28,6 +28,7 @@ class SqueezeExcitation(nn.Module):
         nn.init.zeros_(self.gate[0].bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x [B, C, H, W] scaled per sample and channel by its gate -> [B, C, H, W]."""
         return x * self.gate(x.mean(dim=(2, 3)))[:, :, None, None].to(x.dtype)
 
 
@@ -49,10 +50,12 @@ class ResBlock(nn.Module):
             nn.Conv2d(c, c, 1, stride=stride, bias=False), nn.BatchNorm2d(c))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x [B, F, H, W] -> [B, F, H / stride, W / stride]."""
         return torch.relu(self.body(x) + self.shortcut(x))
 
 
 def conv_bn_relu(channels: int, stride: int) -> nn.Sequential:
+    """3x3 convolution (no bias), batch norm, ReLU: [B, C, H, W] -> [B, C, H / stride, W / stride]."""
     return nn.Sequential(nn.Conv2d(channels, channels, 3, stride=stride, padding=1, bias=False),
                          nn.BatchNorm2d(channels), nn.ReLU(inplace=True))
 
@@ -69,6 +72,7 @@ class Backbone(nn.Module):
             ResBlock(cfg, stride=2 if i in DOWNSAMPLING_BLOCKS else 1) for i in range(NUM_BLOCKS))
 
     def forward(self, grid: torch.Tensor) -> List[torch.Tensor]:
+        """BEV grid [B, F, H, W] -> the three output maps (class docstring), finest first."""
         x, outputs = self.stem(grid), []
         for i, block in enumerate(self.blocks):
             x = block(x)

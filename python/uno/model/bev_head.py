@@ -98,6 +98,7 @@ class BevUnO(_BevOnUnO):
         return model.to(next(uno.parameters()).device)
 
     def height(self, like: torch.Tensor) -> torch.Tensor:
+        """The learned height psi (metres) as the query z [..., 1] for queries ``like`` [..., 3]."""
         return self.psi.to(like.dtype).expand(like.shape[:-1] + (1,))
 
 
@@ -111,4 +112,5 @@ class ImplicitO(_BevOnUnO):
         self._freeze()
 
     def height(self, like: torch.Tensor) -> torch.Tensor:
+        """Zeros [..., 1] for queries ``like`` [..., 3]: a z the BEV decoder ignores."""
         return like.new_zeros(like.shape[:-1] + (1,))  # a placeholder the decoder drops

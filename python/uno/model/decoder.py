@@ -20,6 +20,7 @@ class ResidualFC(nn.Module):
         nn.init.zeros_(self.fc2.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x [..., width] -> x + fc2(relu(fc1(relu(x)))) [..., width]."""
         return x + self.fc2(torch.relu(self.fc1(torch.relu(x))))
 
 
@@ -58,6 +59,7 @@ class ImplicitDecoder(nn.Module):
         return torch.stack((column, row), dim=-1) / self.cfg.z_cell
 
     def forward(self, z: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
+        """Z [B, rows, cols, F] and queries [B, Q, 4] (metres, seconds) -> logits [B, Q] or [B, Q, outputs]."""
         loc = self.locate(queries)
         q = self.cfg.normalise(queries)
         if not self.use_z:

@@ -27,6 +27,7 @@ class DynamicConv2d(nn.Module):
             nn.init.kaiming_uniform_(kernel, a=math.sqrt(5))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x [B, C_in, H, W] -> [B, C_out, H / stride, W / stride], each sample with its own mixed kernel."""
         mix = torch.softmax(self.attention(x.mean(dim=(2, 3))), dim=1)       # [B, K]
         # One matrix product mixes the kernels (an einsum dispatches several permutes and views per call).
         weights = (mix @ self.weight.flatten(1)).view(-1, *self.weight.shape[1:])  # [B, C_out, C_in, 3, 3]

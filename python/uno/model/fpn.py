@@ -20,6 +20,7 @@ class FeaturePyramid(nn.Module):
         self.output = nn.Conv2d(channels, channels, 3, padding=1)
 
     def forward(self, maps: List[torch.Tensor]) -> torch.Tensor:
+        """maps [B, rows / 2^l, cols / 2^l, C], finest first -> Z [B, rows, cols, C] (contiguous)."""
         # [B, H, W, C] seen as NCHW in channels_last memory format; convolutions keep that format.
         nchw = [m.permute(0, 3, 1, 2) for m in maps]
         x = self.lateral[-1](nchw[-1])

@@ -112,4 +112,5 @@ class MP3(nn.Module):
         return torch.logit(prob.clamp(EPS, 1 - EPS)).transpose(1, 2)
 
     def forward(self, points, points_batch, batch_size, queries):
+        """History points [P, 4], points_batch [P] and queries [B, Q, 3] (x, y, t) -> logits [B, Q, C]."""
         return self.decode(self.encode(points, points_batch, batch_size), queries)

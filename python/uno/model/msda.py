@@ -44,6 +44,7 @@ class MultiScaleDeformableAttention(nn.Module):
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
+        """Deformable DETR's initialisation: fanned-out sampling offsets, uniform attention, Xavier projections."""
         # As Deformable DETR: head h starts looking along direction 2 pi h / heads, its points at 1, 2, ...
         # pixels; the attention starts uniform.
         nn.init.zeros_(self.offsets.weight)
@@ -62,6 +63,7 @@ class MultiScaleDeformableAttention(nn.Module):
 
     def forward(self, query: torch.Tensor, ref: torch.Tensor, value: torch.Tensor,
                 shapes: Sequence[Tuple[int, int]]) -> torch.Tensor:
+        """query [B, Q, C], ref [Q, 2], value [B, Q_all, C] and per-level ``shapes`` -> [B, Q, C]."""
         b, q, c = query.shape
         h, lv, p = self.heads, self.levels, self.points
         d = c // h
@@ -92,6 +94,7 @@ class DeformableEncoderLayer(nn.Module):
 
     def forward(self, tokens: torch.Tensor, pos: torch.Tensor, ref: torch.Tensor,
                 shapes: Sequence[Tuple[int, int]]) -> torch.Tensor:
+        """tokens and pos [B, Q, C], ref [Q, 2]: self-attention and feed-forward, post-norm -> [B, Q, C]."""
         attended = self.attention(tokens + pos.to(tokens.dtype), ref, tokens, shapes)
         tokens = self.norm1(tokens + self.dropout(attended))
         return self.norm2(tokens + self.dropout(self.ffn(tokens)))
@@ -107,6 +110,7 @@ class DeformableEncoder(nn.Module):
         self.layers = nn.ModuleList(DeformableEncoderLayer(cfg, levels) for _ in range(cfg.msda_layers))
 
     def forward(self, maps: List[torch.Tensor]) -> List[torch.Tensor]:
+        """maps [B, rows_l, cols_l, C], one per level -> fused maps of the same shapes."""
         b, c = maps[0].shape[0], maps[0].shape[-1]
         shapes = [tuple(m.shape[1:3]) for m in maps]
         tokens = torch.cat([m.reshape(b, -1, c) for m in maps], dim=1)

@@ -83,6 +83,7 @@ class Occ4DConfig:
 
     @property
     def samples(self) -> int:
+        """Depth samples per rendered ray: every render_step metres from 0 to max_depth."""
         return int(self.max_depth / self.render_step) + 1
 
 
@@ -210,6 +211,7 @@ class Occ4D(nn.Module):
 
     def forward(self, points: torch.Tensor, points_batch: torch.Tensor, batch_size: int,
                 rays: torch.Tensor) -> torch.Tensor:
+        """History points [P, 4], points_batch [P] and rays [B, R, 7] -> expected depth [B, R] (metres)."""
         return self.render(self.encode(points, points_batch, batch_size), rays)
 
     @staticmethod

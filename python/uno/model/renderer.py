@@ -159,6 +159,7 @@ class RenderHead(nn.Module):
         return self.mlp[0].in_features
 
     def forward(self, logits: torch.Tensor, inside: torch.Tensor) -> torch.Tensor:
+        """logits [R, N_r] and inside mask [R, N_r] -> regressed depth [R] (metres, unbounded)."""
         n = self.cfg.n_points
         if logits.dim() != 2 or logits.shape[1] != n or inside.shape != logits.shape:
             raise ValueError(f"RenderHead: arguments 'logits' and 'inside' must be [R, {n}], got "

@@ -12,6 +12,8 @@ from uno.loading.device import pick_device
 
 @dataclass(frozen=True)
 class DistInfo:
+    """This process's place in the run: rank, world size, local rank and its device."""
+
     rank: int = 0
     world_size: int = 1
     local_rank: int = 0
@@ -24,6 +26,7 @@ class DistInfo:
 
     @property
     def enabled(self) -> bool:
+        """Whether the run has more than one process."""
         return self.world_size > 1
 
 

@@ -47,6 +47,7 @@ class PackedWindow:
         return pinned
 
     def unpack(self) -> dict:
+        """The window dict, its tensors views of ``buffer``."""
         return {key: self._view(value) if isinstance(value, _Slot) else value for key, value in self.fields.items()}
 
 

@@ -41,6 +41,7 @@ class StepProfiler:
             torch.cuda.synchronize(self.device)
 
     def before(self, step: int) -> None:
+        """Called before each step: starts the profiler at step ``first``."""
         if step != self.first:
             return
         # On CUDA only the GPU's activity: host-side tracing would slow the very launches measured.
@@ -52,6 +53,7 @@ class StepProfiler:
         self.start = time.perf_counter()
 
     def after(self, step: int) -> None:
+        """Called after each step: after step ``stop - 1`` stops the profiler and writes the two files."""
         if self.profiler is None or step != self.stop - 1:
             return
         self._sync()

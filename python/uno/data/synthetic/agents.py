@@ -100,9 +100,11 @@ class Path:
 
     @property
     def length(self) -> float:
+        """Total arclength, metres."""
         return float(self.s[-1])
 
     def sample(self, s):
+        """(x, y, heading) at arclengths ``s`` [...] (metres, clamped to [0, length]); each [...], radians."""
         s = np.clip(s, 0.0, self.length)
         return (np.interp(s, self.s, self.points[:, 0]), np.interp(s, self.s, self.points[:, 1]),
                 np.interp(s, self.s, self.heading))

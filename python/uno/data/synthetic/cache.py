@@ -37,6 +37,7 @@ class SweepCache:
         self.folder = Path(os.path.expanduser(str(root))) / key
 
     def has(self, k: int) -> bool:
+        """Whether sweep k has a file here (readable or not)."""
         return self._path(k).exists()
 
     def _path(self, k: int) -> Path:

@@ -31,6 +31,8 @@ def _boxes(center, heading, half, z0):
 
 
 def make_static(roads: List[Road], cfg: WorldConfig, rng: np.random.Generator) -> Primitives:
+    """The scenery solids (owner -1) along both sides of every road: sidewalk slabs, buildings, poles,
+    signs, trees and hedges, none intruding on another road."""
     rows = []
     for ri, road in enumerate(roads):
         for side in (1, -1):

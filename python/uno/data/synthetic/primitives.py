@@ -44,6 +44,7 @@ class Primitives:
 
     @classmethod
     def concat(cls, parts: Sequence["Primitives"]) -> "Primitives":
+        """One table of the rows of ``parts``, in order."""
         return cls(*(np.concatenate([getattr(p, f) for p in parts])
                      for f in ("kind", "owner", "center", "yaw", "half")))
 

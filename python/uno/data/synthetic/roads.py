@@ -31,6 +31,7 @@ class Road:
 
     @property
     def length(self) -> float:
+        """Centreline arclength, metres."""
         return float(self.s[-1])
 
     @property

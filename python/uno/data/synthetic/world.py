@@ -54,6 +54,7 @@ class SyntheticWorld:
 
     # --- time --------------------------------------------------------------------------------
     def sweep_timestamp_ns(self, k: int) -> int:
+        """Start time of sweep k, integer nanoseconds (k rig periods after 0)."""
         return int(round(k * self.rig.period * 1e9))
 
     # --- LiDAR ----------------------------------------------------------------------------------
@@ -189,6 +190,7 @@ class SyntheticWorld:
         return Boxes(*cols)
 
     def log(self) -> Log:
+        """The world as a Log: its rig's extrinsics, ego poses, every sweep (rendered on demand) and boxes."""
         cfg = self.config.lidar
         ext = np.stack([se3(np.eye(3), m) for m in cfg.mounts])
         stamps = np.array([self.sweep_timestamp_ns(k) for k in range(self.n_sweeps)], np.int64)

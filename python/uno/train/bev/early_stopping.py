@@ -69,9 +69,11 @@ class EarlyStopping:
         return self.deadline is not None and time.time() > self.deadline
 
     def state_dict(self) -> dict:
+        """The tracker's state for a checkpoint (best loss and step, patience count, history, best model)."""
         return {"best_loss": self.best_loss, "best_step": self.best_step, "bad": self.bad, "stopped": self.stopped,
                 "history": self.history, "best_model": self.best_model}
 
     def load_state_dict(self, state: dict) -> None:
+        """Restores the state of :meth:`state_dict`."""
         for key in ("best_loss", "best_step", "bad", "stopped", "history", "best_model"):
             setattr(self, key, state[key])

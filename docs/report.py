@@ -1,0 +1,114 @@
+"""Regenerates every results table in the Markdown files of this repository from the committed JSON.
+
+A generated table sits between two markers that name its generator and its JSON file:
+
+    <!-- report: pointcloud-table docs/results/synthetic_medium/eval/results.json -->
+    ...
+    <!-- /report -->
+
+    python docs/report.py           # rewrites every block in README.md and docs/**/*.md
+    python docs/report.py --check   # exit status 1, naming each block that differs from its JSON
+
+``tests/test_docs.py`` runs the check, so a typed number in a table fails the tests.
+"""
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+from typing import Callable, Dict, List
+
+from uno.eval.forecast import COLUMNS, LABELS, ROWS, bootstrap_tables
+from uno.eval.recall import format_table
+from uno.jobs.bev_results import report_markdown
+
+ROOT = Path(__file__).resolve().parents[1]
+BLOCK = re.compile(r"(<!-- report: (?P<name>[\w-]+) (?P<json>\S+) -->\n)(?P<body>.*?)(<!-- /report -->)", re.S)
+
+
+def pointcloud_table(results: Dict) -> str:
+    """Tables 1 and 3 side by side: each method's NFCD and CD (4d-occ) and its AbsRel and L1 in both protocols,
+    averaged over every frame of the split."""
+    modes = results["protocols"]
+    methods = modes["4d-occ"]["methods"]
+    rows = [r for r in ROWS if r in methods] + [r for r in methods if r not in ROWS]
+    header = ["method", "NFCD (m^2)", "CD (m^2)", "AbsRel 4d-occ (%)", "L1 4d-occ (m)", "AbsRel evalkit (%)",
+              "L1 evalkit (m)"]
+    scale = {key: s for key, _, s in COLUMNS}
+    lines = ["| " + " | ".join(header) + " |", "|---|" + "---:|" * (len(header) - 1)]
+    for r in rows:
+        cells = [(mode, key) for mode, key in (("4d-occ", "NFCD"), ("4d-occ", "CD"), ("4d-occ", "AbsRel"),
+                                                ("4d-occ", "L1"), ("evalkit", "AbsRel"), ("evalkit", "L1"))]
+        values = [modes[mode]["methods"][r]["average"][key] * scale[key] for mode, key in cells]
+        lines.append(f"| {LABELS.get(r, r)} | " + " | ".join(f"{v:.3f}" for v in values) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def pointcloud_differences(results: Dict) -> str:
+    """Every method's difference to UnO in each protocol and metric, with its paired bootstrap interval."""
+    return bootstrap_tables(results["bootstrap"]).rstrip() + "\n"
+
+
+def recall_table(results: Dict) -> str:
+    """Recall at precision 0.7 per method and class, with the paired intervals (``uno.eval.recall``)."""
+    return format_table(results) + "\n"
+
+
+def bev_tables(results: Dict) -> str:
+    """Fig. 3's mAP against labelled frames and Table 2's BEV columns (``uno bev-study report``)."""
+    md = report_markdown(results)
+    return md.split("\n", 2)[2].replace("## ", "### ")  # the file's title line is the README's to give
+
+
+GENERATORS: Dict[str, Callable[[Dict], str]] = {
+    "pointcloud-table": pointcloud_table, "pointcloud-differences": pointcloud_differences,
+    "recall-table": recall_table, "bev-tables": bev_tables,
+}
+
+
+def documents(root: Path = ROOT) -> List[Path]:
+    """The Markdown files that may hold generated blocks: the README and everything under docs/."""
+    return [root / "README.md", *sorted((root / "docs").rglob("*.md"))]
+
+
+def regenerate(text: str, root: Path = ROOT) -> str:
+    """``text`` with each block's body made anew from its JSON; ValueError naming an unknown generator."""
+    def fill(m: re.Match) -> str:
+        if m["name"] not in GENERATORS:
+            raise ValueError(f"unknown table generator '{m['name']}' (have {sorted(GENERATORS)})")
+        results = json.loads((root / m["json"]).read_text())
+        return m.group(1) + GENERATORS[m["name"]](results) + m.group(5)
+    return BLOCK.sub(fill, text)
+
+
+def stale(root: Path = ROOT) -> List[str]:
+    """'file: generator json' of every block whose text differs from what its JSON gives."""
+    out = []
+    for path in documents(root):
+        text = path.read_text()
+        for old, new in zip(BLOCK.finditer(text), BLOCK.finditer(regenerate(text, root))):
+            if old["body"] != new["body"]:
+                out.append(f"{path.relative_to(root)}: {old['name']} {old['json']}")
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--check", action="store_true", help="change nothing; exit 1 if a table differs from its JSON")
+    a = p.parse_args(argv)
+    if a.check:
+        bad = stale()
+        print("\n".join(f"stale: {b}" for b in bad) or "every generated table matches its JSON")
+        return 1 if bad else 0
+    for path in documents():
+        text = path.read_text()
+        new = regenerate(text)
+        if new != text:
+            path.write_text(new)
+            print(f"rewrote {path.relative_to(ROOT)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
