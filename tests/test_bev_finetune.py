@@ -166,8 +166,9 @@ def test_finetune_then_eval_bev_end_to_end(tmp_path, uno_checkpoint, capsys):
     assert summary["labelled_frames"] == 3 and summary["trainable"] == "decoder"
     assert summary["best_step"] in (1, 2) and len(summary["validation"]) == 2
     assert (out / "tb").is_dir()
-    main(["eval-bev", "--checkpoint", str(out / "checkpoint.pt"), "--windows", "1"])
+    main(["eval-bev", "--checkpoint", str(out / "checkpoint.pt"), "--windows", "1", "--held-out-seed", "20500"])
     result = json.loads((out / "bev_eval_small.json").read_text())
+    assert result["split"].startswith("1 synthetic held-out logs (seeds 20500+)")
     assert result["grid"]["name"] == "small" and 0.0 <= result["mAP"] <= 1.0 and 0.0 <= result["soft_iou"] <= 1.0
     assert set(result["per_time"]) == {"0.0", "0.5", "1.0", "1.5", "2.0", "2.5", "3.0"}
     assert (out / f"bev_vehicle_window{result['windows'][0]}.png").stat().st_size > 10_000

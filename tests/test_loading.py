@@ -7,7 +7,7 @@ import torch
 
 from uno import Forecaster
 from uno.cli import main
-from uno.jobs.common import eval_config
+from uno.jobs.common import HELD_OUT_SEED_OFFSET, eval_config, held_out_seed
 from uno.jobs.weights import export_weights
 from uno.loading.checkpoint import load_checkpoint, rng_state, save_checkpoint
 from uno.loading.config import load_config
@@ -88,3 +88,12 @@ def test_the_weights_verb_takes_shipped_weights_too(tmp_path):
     state = load_checkpoint(tmp_path / "eval.pt")
     assert state["step"] == shipped.step == int(read_header(resolve("uno_small"))["info"]["steps"])
     assert state["config"] == shipped.config.to_dict()
+
+
+def test_held_out_logs_default_to_unseen_seeds_and_take_another_seed(files):
+    cfg = files["config"]
+    assert held_out_seed(cfg) == cfg.run.seed + HELD_OUT_SEED_OFFSET and held_out_seed(cfg, 31337) == 31337
+    real = load_config("small", ["data.dataset=av2", "data.root=/data/av2"])
+    assert held_out_seed(real) == real.run.seed
+    with pytest.raises(ValueError, match="'held_out_seed' picks synthetic logs; for av2 give eval_root"):
+        held_out_seed(real, 5)

@@ -33,9 +33,10 @@ def checkpoints(tmp_path_factory):
 
 def test_eval_recall_on_the_synthetic_held_out_logs(checkpoints, tmp_path, capsys):
     main(["eval-recall", "--checkpoint", f"UnO={checkpoints['UnO']}", "--checkpoint",
-          f"4D-Occ={checkpoints['4D-Occ']}", "--out", str(tmp_path), "--windows", "1", *GRID, *TINY])
+          f"4D-Occ={checkpoints['4D-Occ']}", "--out", str(tmp_path), "--windows", "1", "--held-out-seed", "20500",
+          *GRID, *TINY])
     doc = json.loads((tmp_path / "recall.json").read_text())
-    assert doc["split"].startswith("synthetic held-out logs (seeds 10000+); 1 windows spread over the "
+    assert doc["split"].startswith("synthetic held-out logs (seeds 20500+); 1 windows spread over the "
                                    "non-overlapping ones (quick option --windows 1): 1 of")
     assert doc["bootstrap"]["windows"] == 1 and doc["bootstrap"]["reference"] == "UnO"
     assert set(doc["methods"]) == {"UnO", "4D-Occ"}

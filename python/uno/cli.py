@@ -224,6 +224,8 @@ def _eval_bev_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--windows", type=int, help="evaluate this many held-out windows, spread evenly")
     p.add_argument("--window-stride", type=int, default=10, help="evaluate every n-th held-out window")
     p.add_argument("--eval-root", help="labelled AV2 split to evaluate (real data)")
+    p.add_argument("--held-out-seed", type=int, help="synthetic: seed of the first held-out log (default: "
+                                                     "the training seed + 10000)")
 
 
 def eval_bev(args: argparse.Namespace) -> None:
@@ -234,7 +236,7 @@ def eval_bev(args: argparse.Namespace) -> None:
     if args.eval_root:
         _existing(args.eval_root, "eval-root")
     run_eval_bev(args.checkpoint, args.out, grid=args.grid, windows=args.windows,
-                 window_stride=args.window_stride, eval_root=args.eval_root)
+                 window_stride=args.window_stride, eval_root=args.eval_root, held_out_seed=args.held_out_seed)
 
 
 def _bev_study_arguments(p: argparse.ArgumentParser) -> None:
@@ -283,6 +285,8 @@ def _eval_recall_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--z-range", type=float, nargs=2, default=[0.0, 3.0], help="z range, m")
     p.add_argument("--precision", type=float, default=0.7, help="precision the threshold must reach")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--held-out-seed", type=int, help="synthetic: seed of the first held-out log (default: "
+                                                     "the training seed + 10000)")
     p.add_argument("overrides", nargs="*", metavar="section.key=value", help="checkpoint config overrides")
 
 
@@ -304,7 +308,7 @@ def eval_recall(args: argparse.Namespace) -> None:
     grid = EvalGrid(extent=args.extent, voxel=args.voxel, z_range=tuple(args.z_range))
     cfg = RecallConfig(times=tuple(args.times), grid=grid, precision=args.precision)
     run_recall(named, args.out, cfg, windows=args.windows, eval_root=args.eval_root,
-               overrides=args.overrides, device=args.device)
+               overrides=args.overrides, device=args.device, held_out_seed=args.held_out_seed)
 
 
 def _forecast_arguments(p: argparse.ArgumentParser) -> None:

@@ -40,7 +40,8 @@ from uno.eval.forecast import (
 )
 from uno.eval.pointcloud_metrics import MODES
 from uno.eval.ray_training import fit_renderers
-from uno.jobs.common import BASELINES, HELD_OUT_SEED_OFFSET, RAYTRACING_VOXEL, eval_config
+from uno.jobs.common import BASELINES, RAYTRACING_VOXEL, eval_config
+from uno.jobs.common import held_out_seed as held_out_seed_of
 from uno.loading.build import build_dataset
 from uno.loading.config import TrainConfig
 from uno.loading.device import pick_device
@@ -127,12 +128,10 @@ def _renderers(models: Dict[str, tuple], rcfg: RendererConfig, cfg: TrainConfig,
 
 
 def _held_out(cfg: TrainConfig, eval_root: Optional[str], held_out_seed: Optional[int]):
+    seed = held_out_seed_of(cfg, held_out_seed)
     if cfg.data.dataset == "synthetic":
-        seed = cfg.run.seed + HELD_OUT_SEED_OFFSET if held_out_seed is None else held_out_seed
         held_out = build_dataset(cfg.data, seed)
         return held_out, f"synthetic held-out logs (seeds {seed}-{seed + len(held_out.logs) - 1})"
-    if held_out_seed is not None:
-        raise ValueError(f"argument 'held_out_seed' picks synthetic logs; for {cfg.data.dataset} give eval_root")
     if not eval_root:
         raise ValueError(f"argument 'eval_root' must name the {cfg.data.dataset} split to evaluate")
     return build_dataset(dataclasses.replace(cfg.data, root=eval_root), cfg.run.seed), \

@@ -2,7 +2,7 @@
 trains with, and the training config of a model file as an evaluation reads it."""
 
 from pathlib import Path
-from typing import Sequence, Union
+from typing import Optional, Sequence, Union
 
 from uno.loading.config import TrainConfig, apply_override, from_dict
 from uno.loading.models import load_world_model
@@ -26,3 +26,14 @@ def eval_config(checkpoint: Union[str, Path], overrides: Sequence[str] = ()) -> 
                              f"not change it")
         apply_override(tree, item)
     return from_dict(TrainConfig, tree, "")
+
+
+def held_out_seed(cfg: TrainConfig, seed: Optional[int] = None) -> int:
+    """The seed of the first synthetic held-out log: ``seed`` when given (``--held-out-seed``: logs nobody
+    tuned on), else the training seed + ``HELD_OUT_SEED_OFFSET``; ValueError for real data, whose held-out
+    split is a folder (``eval_root``)."""
+    if cfg.data.dataset != "synthetic":
+        if seed is not None:
+            raise ValueError(f"argument 'held_out_seed' picks synthetic logs; for {cfg.data.dataset} give eval_root")
+        return cfg.run.seed
+    return cfg.run.seed + HELD_OUT_SEED_OFFSET if seed is None else seed

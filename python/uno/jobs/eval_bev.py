@@ -26,7 +26,7 @@ from uno.data.bev_labels import bev_labels
 from uno.data.labelled import LabelledWindows, class_list
 from uno.data.windows import spread_indices
 from uno.eval.bev_metrics import BevMetrics, fmt
-from uno.jobs.common import HELD_OUT_SEED_OFFSET
+from uno.jobs.common import held_out_seed
 from uno.loading.build import cached_dataset, check_region
 from uno.loading.device import pick_device
 from uno.loading.models import load_bev_model
@@ -93,10 +93,11 @@ def window_labels(tracks, grid: BevGrid, classes: int) -> torch.Tensor:
                         for t in grid.times])
 
 
-def held_out(cfg, eval_root: Optional[str], datasets: Optional[dict] = None):
-    """(dataset, description) of the held-out split (``datasets``: see ``cached_dataset``)."""
+def held_out(cfg, eval_root: Optional[str], datasets: Optional[dict] = None, seed: Optional[int] = None):
+    """(dataset, description) of the held-out split (``datasets``: see ``cached_dataset``; ``seed``: the first
+    synthetic held-out log's, see ``uno.jobs.common.held_out_seed``)."""
+    seed = held_out_seed(cfg, seed)
     if cfg.data.dataset == "synthetic":
-        seed = cfg.run.seed + HELD_OUT_SEED_OFFSET
         data = dataclasses.replace(cfg.data, options={**cfg.data.options, "logs": cfg.bev.eval_logs})
         return cached_dataset(datasets, data, seed), f"{cfg.bev.eval_logs} synthetic held-out logs (seeds {seed}+)"
     if not eval_root:
@@ -142,7 +143,8 @@ def format_table(summary: Dict, grid: BevGrid) -> str:
 
 def run_eval_bev(checkpoint, out_dir=None, grid: Optional[str] = None, windows: Optional[int] = None,
                  window_stride: int = 10, eval_root: Optional[str] = None, pictures: bool = True,
-                 progress: bool = True, datasets: Optional[dict] = None) -> Dict:
+                 progress: bool = True, datasets: Optional[dict] = None,
+                 held_out_seed: Optional[int] = None) -> Dict:
     """``uno eval-bev``: evaluates a BEV checkpoint; writes ``bev_eval_<grid>.json`` / ``.md`` (and
     pictures) to ``out_dir`` (default: the checkpoint's folder); returns the JSON's content."""
     start = time.perf_counter()
@@ -155,7 +157,7 @@ def run_eval_bev(checkpoint, out_dir=None, grid: Optional[str] = None, windows: 
     check_region(cfg, g.half, f"evaluation grid '{g.name}'")
     if window_stride < 1:
         raise ValueError(f"argument 'window_stride' must be >= 1, got {window_stride}")
-    dataset, split = held_out(cfg, eval_root, datasets)
+    dataset, split = held_out(cfg, eval_root, datasets, held_out_seed)
     indices = list(range(0, len(dataset), window_stride))
     if windows is not None:
         if windows < 1:

@@ -13,7 +13,7 @@ import torch
 from uno.eval.forecast import held_out_windows
 from uno.eval.occupancy import model_predictor
 from uno.eval.recall import RecallConfig, evaluate_recall, write_results
-from uno.jobs.common import HELD_OUT_SEED_OFFSET, eval_config
+from uno.jobs.common import eval_config, held_out_seed
 from uno.loading.build import build_dataset
 from uno.loading.config import TrainConfig
 from uno.loading.device import pick_device
@@ -25,15 +25,16 @@ def _history(cfg: TrainConfig) -> tuple:
     return cfg.data.dataset, window.get("history"), window.get("interval_s")
 
 
-def eval_dataset(cfg: TrainConfig, eval_root: Optional[str], horizon: float):
+def eval_dataset(cfg: TrainConfig, eval_root: Optional[str], horizon: float, seed: Optional[int] = None):
     """(dataset, split description): the checkpoint's windows with every future sweep (the
-    evaluation needs the sweep at each evaluation time) out to ``horizon`` s."""
+    evaluation needs the sweep at each evaluation time) out to ``horizon`` s; synthetic held-out logs from
+    ``seed`` (``held_out_seed``)."""
     options = dict(cfg.data.options)
     options["window"] = {**options.get("window", {}), "future_stride": 1,
                          "horizon_s": max(horizon, options.get("window", {}).get("horizon_s", 0.0))}
     data = dataclasses.replace(cfg.data, options=options)
+    seed = held_out_seed(cfg, seed)
     if cfg.data.dataset == "synthetic":
-        seed = cfg.run.seed + HELD_OUT_SEED_OFFSET
         return build_dataset(data, seed), f"synthetic held-out logs (seeds {seed}+)"
     if not eval_root:
         raise ValueError(f"argument 'eval_root' must name the {cfg.data.dataset} split to evaluate")
@@ -56,7 +57,7 @@ def check_roi(name: str, model_cfg, cfg: RecallConfig) -> None:
 
 def run_recall(checkpoints: Dict[str, str], out_dir, cfg: RecallConfig = RecallConfig(),
                windows: Optional[int] = None, eval_root: Optional[str] = None, overrides: Sequence[str] = (),
-               device: str = "auto", progress: bool = True) -> Dict:
+               device: str = "auto", progress: bool = True, held_out_seed: Optional[int] = None) -> Dict:
     """Evaluates each named checkpoint on the same windows; returns ``evaluate_recall``'s dict.
 
     The windows are those of the first checkpoint's data config (every checkpoint must have been
@@ -73,7 +74,7 @@ def run_recall(checkpoints: Dict[str, str], out_dir, cfg: RecallConfig = RecallC
             raise ValueError(f"checkpoint '{name}' was trained on {_history(c)} (dataset, history, "
                              f"interval_s), the first on {_history(first)}: evaluate them separately")
     dev = pick_device(device)
-    dataset, split = eval_dataset(first, eval_root, max(cfg.times))
+    dataset, split = eval_dataset(first, eval_root, max(cfg.times), held_out_seed)
     indices, how = held_out_windows(dataset, windows)
     split += f"; {how}: {len(indices)} of {len(dataset)} windows"
     print(f"geometric occupancy eval on {split}: {', '.join(checkpoints)}", flush=True)

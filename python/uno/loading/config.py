@@ -91,6 +91,10 @@ class RunSection:
     # default until a GPU timing shows compile pays for its build time.
     compile: str = "eager"
     profile_steps: list = field(default_factory=list)  # [first, stop): torch.profiler -> profile.txt
+    # The held-out objective (uno.train.held_out): 0 = off; else this many windows, scored at every checkpoint
+    validation_windows: int = 0
+    validation_logs: int = 2  # synthetic logs it spreads over (seeds uno.train.held_out.VALIDATION_SEED_OFFSET+)
+    validation_root: str = ""  # real data: the folder of the validation split
 
 
 @dataclass
@@ -117,7 +121,7 @@ CHOICES = {
     ("run", "compile"): ("auto", "compiled", "eager"),
     ("data", "dataset"): tuple(DATASETS),
 }
-AT_LEAST_ONE = {("data", "batch_size"), ("optim", "accumulation"), ("optim", "total_steps")}
+AT_LEAST_ONE = {("data", "batch_size"), ("optim", "accumulation"), ("optim", "total_steps"), ("run", "validation_logs")}
 
 
 def preset_names() -> list:

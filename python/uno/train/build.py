@@ -1,19 +1,21 @@
 """From a :class:`TrainConfig` to a ready :class:`Trainer`: the model and dataset (``uno.loading.build``) and
 the batches and objective of the run's loss mode (``LOSS_MODES``)."""
 
+import dataclasses
 from typing import Optional
 
 import torch
 
 from uno.data.pseudo_labels import RAY_KEYS, pseudo_labels
 from uno.data.rays import clip_rays_to_roi, sweep_period_s
-from uno.data.windows import EVAL_HORIZONS_S
+from uno.data.windows import EVAL_HORIZONS_S, spread_indices
 from uno.loading.build import build_dataset, build_model
 from uno.loading.config import LossSection, TrainConfig
 from uno.model.occ4d import Occ4D
 from uno.model.renderer import RendererConfig
 from uno.registry import Registry
 from uno.train.distributed import DistInfo
+from uno.train.held_out import VALIDATION_SEED_OFFSET, HeldOutObjective
 from uno.train.occ4d_batch import RenderRayBatch
 from uno.train.ray_batch import RayObjective, RayObjectiveBatch
 from uno.train.trainer import Trainer, seed_everything
@@ -68,6 +70,7 @@ LOSS_MODES = Registry("loss mode", {"balanced": pseudo_label_objective, "unbalan
 
 def build_trainer(cfg: TrainConfig, dist_info: Optional[DistInfo] = None, resume: bool = False) -> Trainer:
     """The trainer of ``cfg`` (``resume``: from the run folder's checkpoint), its model seeded first."""
+    check_validation(cfg)  # before any data is built
     seed_everything(cfg.run.seed)  # before the model: its initialisation is part of the run
     model = build_model(cfg.model)
     dataset = build_dataset(cfg.data, cfg.run.seed)
@@ -75,4 +78,32 @@ def build_trainer(cfg: TrainConfig, dist_info: Optional[DistInfo] = None, resume
         make_batch, objective = RenderRayBatch(model.cfg), None
     else:
         make_batch, objective = LOSS_MODES.get(cfg.loss.mode, "config key 'loss.mode'")(cfg, model, dataset)
-    return Trainer(cfg, model, dataset, make_batch, dist_info=dist_info, resume=resume, objective=objective)
+    return Trainer(cfg, model, dataset, make_batch, dist_info=dist_info, resume=resume, objective=objective,
+                   validator=held_out_objective(cfg))
+
+
+def check_validation(cfg: TrainConfig) -> None:
+    """ValueError naming the config key when the held-out objective's settings cannot work."""
+    if cfg.run.validation_windows < 0:
+        raise ValueError(f"config key 'run.validation_windows' must be >= 0 (0: off), got {cfg.run.validation_windows}")
+    if cfg.run.validation_windows and cfg.data.dataset != "synthetic" and not cfg.run.validation_root:
+        raise ValueError(f"config key 'run.validation_root' must name a {cfg.data.dataset} validation split "
+                         f"when run.validation_windows is set")
+
+
+def held_out_objective(cfg: TrainConfig) -> Optional[HeldOutObjective]:
+    """The run's held-out objective (``run.validation_windows`` windows of the validation logs or folder), or
+    None when ``run.validation_windows`` is 0."""
+    run = cfg.run
+    check_validation(cfg)
+    if run.validation_windows == 0:
+        return None
+    if cfg.data.dataset == "synthetic":
+        section = dataclasses.replace(cfg.data, options={**cfg.data.options, "logs": run.validation_logs})
+        data = build_dataset(section, run.seed + VALIDATION_SEED_OFFSET)
+    else:
+        data = build_dataset(dataclasses.replace(cfg.data, root=run.validation_root), run.seed)
+    if len(data) == 0:
+        raise ValueError("the validation data of run.validation_windows has no complete window")
+    picks = spread_indices(len(data), min(run.validation_windows, len(data)))
+    return HeldOutObjective([data[i] for i in picks], seed=run.seed + VALIDATION_SEED_OFFSET)
