@@ -4,7 +4,8 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.uno-installed
-# pytest-xdist workers; tests/conftest.py gives each its share of the cores' threads.
+# pytest-xdist workers; tests/conftest.py gives each its share of the cores' threads. --dist worksteal: a
+# worker that runs dry takes queued tests from the other (test lengths run from 0.01 s to 30 s).
 TEST_WORKERS ?= 2
 
 $(STAMP): pyproject.toml CMakeLists.txt $(wildcard csrc/*) $(wildcard uno_ext/*.py)

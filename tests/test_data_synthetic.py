@@ -215,7 +215,8 @@ def _windows_equal(a, b, origin_atol=0.0):
 
 
 def test_disk_cache_renders_once_and_reads_back_the_same_windows(tmp_path):
-    base = replace(SyntheticConfig.preset("small"), logs=1, cache_sweeps=False)
+    small = SyntheticConfig.preset("small")
+    base = replace(small, logs=1, cache_sweeps=False, world=replace(small.world, duration_s=3.0))  # 14 windows
     fresh = SyntheticDataset(base)[3]
     first = SyntheticDataset(replace(base, cache_dir=str(tmp_path)))
     filled = first[3]
@@ -235,7 +236,8 @@ def test_disk_cache_renders_once_and_reads_back_the_same_windows(tmp_path):
 
 
 def test_disk_cache_is_keyed_by_world_and_rewrites_unreadable_files(tmp_path):
-    base = replace(SyntheticConfig.preset("small"), logs=1)
+    small = SyntheticConfig.preset("small")
+    base = replace(small, logs=1, world=replace(small.world, duration_s=3.0))  # a few windows are enough
     SyntheticDataset(replace(base, cache_dir=str(tmp_path)))[0]
     other = replace(base, cache_dir=str(tmp_path), world=replace(base.world, parked_probability=0.9))
     SyntheticDataset(other)[0]
