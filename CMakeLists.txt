@@ -96,7 +96,9 @@ target_compile_definitions(uno_kernels PUBLIC
 # torch >= 2.13 headers use C++20 bit-field initializers that GCC accepts in C++17 with a warning.
 target_compile_options(uno_kernels PUBLIC $<$<COMPILE_LANGUAGE:CXX>:-Wno-c++20-extensions>)
 target_compile_options(uno_kernels PRIVATE
-  $<$<COMPILE_LANGUAGE:CXX>:-fopenmp -O3 -Wall -Wno-unused-function>
+  # -ffp-contract=off: no fused multiply-adds where the target has them, so the CPU kernels' arithmetic is
+  # their references' on any CPU (the tests compare some of them bit for bit).
+  $<$<COMPILE_LANGUAGE:CXX>:-fopenmp -O3 -ffp-contract=off -Wall -Wno-unused-function>
   $<$<COMPILE_LANGUAGE:CUDA>:-O3 --expt-relaxed-constexpr --use_fast_math -lineinfo>)
 set(UNO_LINK_LIBS ${UNO_TORCH_CPU} ${UNO_C10})
 if(UNO_TORCH_GOMP)

@@ -97,7 +97,8 @@ def train(args: argparse.Namespace) -> None:
 
 def _demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs/demo", help="output folder")
-    p.add_argument("--steps", type=int, default=None, help="training steps (default: the small preset's)")
+    p.add_argument("--steps", type=int, default=None, help="training steps of the CPU run (default: "
+                                                            "uno.jobs.demo.DEMO_STEPS, 300)")
     p.add_argument("--reference", help="weights to score and draw beside this run (.safetensors or shipped name; "
                                        "default: the shipped GPU-trained uno_small)")
     p.add_argument("--no-reference", action="store_true", help="score and draw this run's CPU model alone")

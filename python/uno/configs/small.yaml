@@ -1,4 +1,4 @@
-# The CPU preset trained by `uno demo`: the same model code and schedule with smaller numbers.
+# The CPU preset (`uno demo` trains it, for fewer steps): the same model code and schedule with smaller numbers.
 # Warm-up stays 2% of the run, as in the paper (1000 of 50 000 steps).
 model:
   preset: small
@@ -20,7 +20,7 @@ optim:
   lr: 8.0e-4
   warmup_start_lr: 8.0e-5
   warmup_steps: 22
-  total_steps: 1100  # ~4-5 min on 2 CPU cores
+  total_steps: 1100  # ~8 min on 2 idle CPU cores (`uno demo` trains 300 of its own: uno.jobs.demo.DEMO_STEPS)
   weight_decay: 1.0e-4
   grad_clip: 1.0
 run:

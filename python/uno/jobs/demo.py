@@ -7,7 +7,6 @@ cloud forecast picture. The reference model, the GPU-trained weights shipped as 
 """
 
 import json
-import os
 import time
 from pathlib import Path
 from typing import Optional, Sequence
@@ -24,6 +23,7 @@ from uno.jobs.common import HELD_OUT_SEED_OFFSET, RAYTRACING_VOXEL
 from uno.jobs.forecast import ForecastOptions, nearest_sweeps, run_forecast
 from uno.loading.build import build_dataset
 from uno.loading.config import load_config
+from uno.loading.device import size_threads
 from uno.model.renderer import RendererConfig
 from uno.model.weights import preset_of, shipped_names
 from uno.train.build import build_trainer
@@ -33,6 +33,18 @@ HELD_OUT_WINDOWS = 8
 PICTURES = 2
 POINT_TIMES = (1.0, 2.0, 3.0)  # s: the point cloud forecasts scored and drawn
 REFERENCE = "uno_small"  # the shipped GPU-trained weights of the small preset
+# The CPU run's length, shorter than the small preset's (optim.total_steps, what `uno train --config small`
+# runs): enough for the CPU run to beat persistence on moving objects, and the whole job within 6 minutes on
+# 2 cores after set-up (bench/RESULTS.md, "uno demo").
+DEMO_STEPS = 300
+WARMUP_FRACTION = 1000 / 50_000  # the paper's, as the small preset keeps it
+
+
+def demo_steps(steps: Optional[int]) -> tuple:
+    """(total steps, warm-up steps) of the demo's training: ``steps`` or ``DEMO_STEPS``, warm-up the paper's
+    fraction of it (at least one step, and shorter than the run)."""
+    total = steps or DEMO_STEPS
+    return total, min(max(1, round(total * WARMUP_FRACTION)), total - 1)
 
 
 def default_reference() -> Optional[str]:
@@ -42,14 +54,15 @@ def default_reference() -> Optional[str]:
 
 def run_demo(out_dir, steps: Optional[int] = None, overrides: Sequence[str] = (),
              reference: Optional[str] = None) -> dict:
-    """Runs the main job into ``out_dir``; returns the scores (also in ``score.json``): ``model`` and
-    ``persistence`` (occupancy AP of the CPU run), ``pointclouds``, and with ``reference`` the same for it."""
+    """Runs the main job into ``out_dir`` (``steps``: training steps, default ``DEMO_STEPS``); returns the
+    scores (also in ``score.json``): ``model`` and ``persistence`` (occupancy AP of the CPU run),
+    ``pointclouds``, and with ``reference`` the same for it."""
     start = time.perf_counter()
     out = Path(out_dir)
-    extra = [f"optim.total_steps={steps}"] if steps else []
-    cfg = load_config("small", [f"run.out_dir={out}", *extra, *overrides])
-    # One core per data worker, the rest for the model: on 2 cores, more threads only contend.
-    torch.set_num_threads(max(1, (os.cpu_count() or 1) - cfg.data.num_workers))
+    total, warmup = demo_steps(steps)
+    cfg = load_config("small", [f"run.out_dir={out}", f"optim.total_steps={total}",
+                                f"optim.warmup_steps={warmup}", *overrides])
+    size_threads()  # every core for the model: the loader worker reading cached sweeps is mostly idle
     models = {}
     if reference:
         models["reference"] = Forecaster.from_checkpoint(reference)

@@ -4,6 +4,7 @@ run or are skipped (``optim.nonfinite``, :mod:`uno.train.nonfinite`).
 """
 
 import contextlib
+import os
 import random
 import time
 import warnings
@@ -28,7 +29,7 @@ from uno.loading.checkpoint import (
     set_rng_state,
 )
 from uno.loading.config import TrainConfig
-from uno.loading.device import pick_device
+from uno.loading.device import pick_device, size_threads
 from uno.train.distributed import DistInfo, all_reduce_sum
 from uno.train.losses import class_hits, occupancy_bce
 from uno.train.nonfinite import NonFiniteError, NonFiniteGuard, grad_norm
@@ -95,6 +96,8 @@ class Trainer:
         self.cfg = cfg
         self.dist = dist_info or DistInfo(device=pick_device(cfg.run.device))
         self.device = self.dist.device
+        if self.device.type == "cpu":  # every core computes, shared by this host's processes
+            size_threads(int(os.environ.get("LOCAL_WORLD_SIZE", self.dist.world_size)) if self.dist.enabled else 1)
         self.model = model.to(self.device)
         self.net = (DistributedDataParallel(self.model, device_ids=[self.device.index]
                                             if self.device.type == "cuda" else None)
