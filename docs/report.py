@@ -61,9 +61,36 @@ def bev_tables(results: Dict) -> str:
     return md.split("\n", 2)[2].replace("## ", "### ")  # the file's title line is the README's to give
 
 
+def demo_tables(score: Dict) -> str:
+    """``uno demo``'s ``score.json``: occupancy AP of the CPU run, the shipped reference and persistence on all
+    and on moving-object queries, and the point cloud forecasts' L1 / AbsRel against RayTracing."""
+    runs = [("reference (shipped uno_small)", "reference"), ("CPU run", "model"), ("persistence", "persistence")]
+    times = sorted(score["model"]["all"]["ap_at"], key=float)
+    lines = ["| queries | model | AP, all times | forecast AP (t > 0) | " + " | ".join(f"t = {float(t):g} s" for t in times)
+             + " |", "|---|---|" + "---:|" * (2 + len(times))]
+    for subset in ("all", "moving"):
+        for label, key in runs:
+            if key in score:
+                r = score[key][subset]
+                lines.append(f"| {subset} | {label} | {r['ap']:.3f} | {r['ap_forecast']:.3f} | "
+                             + " | ".join(f"{r['ap_at'][t]:.3f}" for t in times) + " |")
+    clouds = score["pointclouds"]
+    models = [(label, key) for label, key in runs[:2] if key in clouds]
+    lines += ["", "| t | rays | " + " | ".join(f"{label} L1 m / AbsRel %" for label, _ in models)
+              + " | RayTracing L1 m / AbsRel % |", "|---|---:|" + "---:|" * (len(models) + 1)]
+    first = clouds[models[0][1]]
+    for t in sorted(first, key=float):
+        cells = [f"{clouds[key][t]['model']['l1_m']:.2f} / {100 * clouds[key][t]['model']['absrel']:.1f}"
+                 for _, key in models]
+        ray = first[t]["RayTracing"]
+        lines.append(f"| {t} s | {first[t]['rays']} | " + " | ".join(cells)
+                     + f" | {ray['l1_m']:.2f} / {100 * ray['absrel']:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
 GENERATORS: Dict[str, Callable[[Dict], str]] = {
     "pointcloud-table": pointcloud_table, "pointcloud-differences": pointcloud_differences,
-    "recall-table": recall_table, "bev-tables": bev_tables,
+    "recall-table": recall_table, "bev-tables": bev_tables, "demo-tables": demo_tables,
 }
 
 
