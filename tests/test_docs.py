@@ -47,3 +47,11 @@ def test_the_documents_speak_of_the_project_not_of_the_work():
     found = [f"{p.relative_to(ROOT)}:{i}" for p in files for i, line in enumerate(p.read_text().splitlines(), 1)
              if journal.search(line)]
     assert found == []
+
+
+def test_every_relative_link_in_the_documents_resolves():
+    documents = [ROOT / "README.md", *ROOT.glob("docs/**/*.md"), ROOT / "bench" / "RESULTS.md"]
+    broken = [f"{md.relative_to(ROOT)}: {link}" for md in documents
+              for link in re.findall(r"\]\(([^)#]+)", md.read_text())
+              if not link.startswith("http") and not (md.parent / link).exists()]
+    assert broken == []
