@@ -15,6 +15,7 @@ from uno.loading.checkpoint import load_checkpoint
 from uno.loading.checkpoint import CheckpointError, CheckpointWriteError, previous_path, save_checkpoint
 from uno.train.distributed import DistInfo
 from uno.train.nonfinite import NonFiniteError, NonFiniteGuard
+from uno.train.schedule import make_scheduler
 from uno.train.trainer import Trainer, seed_everything
 
 from _train_standin import TinyModel, TinyWindows, make_batch, make_trainer, tiny_config
@@ -37,14 +38,14 @@ class PoisonedWindows(TinyWindows):
 
 def _trainer(cfg, poison=(), fused=False, resume=False):
     seed_everything(cfg.run.seed)
-    trainer = Trainer(cfg, TinyModel(), PoisonedWindows(poison), make_batch, resume=resume)
-    if fused:  # the fused AdamW, which skips on the device (uno.train.nonfinite)
-        from uno.train.schedule import make_scheduler
-
-        trainer.optimizer = torch.optim.AdamW(trainer.model.parameters(), lr=cfg.optim.lr,
-                                              betas=tuple(cfg.optim.betas),
-                                              weight_decay=cfg.optim.weight_decay, fused=True)
-        trainer.scheduler = make_scheduler(trainer.optimizer, cfg.optim)
+    trainer = Trainer(cfg, TinyModel(), PoisonedWindows(poison), make_batch)
+    # Both of the guard's paths (uno.train.nonfinite): the fused AdamW skips on the device, the per-tensor one
+    # is skipped by the host reading the flag. The optimizer is chosen before a resume restores its state.
+    trainer.optimizer = torch.optim.AdamW(trainer.model.parameters(), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas),
+                                          weight_decay=cfg.optim.weight_decay, fused=fused, foreach=not fused)
+    trainer.scheduler = make_scheduler(trainer.optimizer, cfg.optim)
+    if resume:
+        trainer.resume_latest()
     return trainer
 
 
