@@ -20,8 +20,8 @@ def lr_at(step: int, cfg: OptimSection) -> float:
 
 
 def make_optimizer(model: torch.nn.Module, cfg: OptimSection) -> torch.optim.AdamW:
-    """AdamW over ``model``'s parameters; the fused implementation when they are all on CUDA or all on the CPU
-    (one kernel over every tensor instead of a loop over 261 of them: the small preset's CPU step 11% faster)."""
+    """AdamW over ``model``'s parameters; the fused implementation (one kernel over every tensor instead of a
+    loop over them) when they are all on CUDA or all on the CPU."""
     devices = {p.device.type for p in model.parameters()}
     fused = len(devices) == 1 and devices <= {"cuda", "cpu"}
     return torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas),
