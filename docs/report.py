@@ -36,10 +36,10 @@ def pointcloud_table(results: Dict) -> str:
     header = ["method", "NFCD (m^2)", "CD (m^2)", "AbsRel 4d-occ (%)", "L1 4d-occ (m)", "AbsRel evalkit (%)",
               "L1 evalkit (m)"]
     scale = {key: s for key, _, s in COLUMNS}
+    cells = (("4d-occ", "NFCD"), ("4d-occ", "CD"), ("4d-occ", "AbsRel"), ("4d-occ", "L1"), ("evalkit", "AbsRel"),
+             ("evalkit", "L1"))
     lines = ["| " + " | ".join(header) + " |", "|---|" + "---:|" * (len(header) - 1)]
     for r in rows:
-        cells = [(mode, key) for mode, key in (("4d-occ", "NFCD"), ("4d-occ", "CD"), ("4d-occ", "AbsRel"),
-                                                ("4d-occ", "L1"), ("evalkit", "AbsRel"), ("evalkit", "L1"))]
         values = [modes[mode]["methods"][r]["average"][key] * scale[key] for mode, key in cells]
         lines.append(f"| {LABELS.get(r, r)} | " + " | ".join(f"{v:.3f}" for v in values) + " |")
     return "\n".join(lines) + "\n"

@@ -11,7 +11,8 @@ from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional
 
 
 class Registry(Mapping):
-    """An ordered, read-only mapping of names to builders (or values) of one ``kind``."""
+    """An ordered mapping of names to builders (or values) of one ``kind``: filled when made or by
+    :meth:`register`, never changed through the mapping interface."""
 
     def __init__(self, kind: str, entries: Optional[Mapping[str, Any]] = None):
         self.kind = kind

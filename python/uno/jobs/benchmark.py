@@ -40,22 +40,21 @@ from uno.eval.forecast import (
 )
 from uno.eval.pointcloud_metrics import MODES
 from uno.eval.ray_training import fit_renderers
-from uno.jobs.common import BASELINES, RAYTRACING_VOXEL, eval_config
+from uno.jobs.common import BASELINES, RAYTRACING_VOXEL, with_overrides
 from uno.jobs.common import held_out_seed as held_out_seed_of
 from uno.loading.build import build_dataset
 from uno.loading.config import TrainConfig
 from uno.loading.device import pick_device
-from uno.loading.models import load_model, load_world_model
+from uno.loading.models import load_world_model
 from uno.model.renderer import RendererConfig, RenderHead
 
 THRESHOLDS = (0.5, 0.8, 0.9, 0.95)
 ONLY = ("oracle", "renderers")  # the parts run_benchmark(only=...) can do alone
 
 
-def check_same_setup(name: str, checkpoint, cfg: TrainConfig) -> None:
-    """Raises ValueError naming ``checkpoint`` when its model preset or data differ from ``cfg``'s (a world
-    model of another preset, or trained on other data, cannot be compared on this benchmark)."""
-    other = eval_config(checkpoint)
+def check_same_setup(name: str, checkpoint, cfg: TrainConfig, other: TrainConfig) -> None:
+    """Raises ValueError naming ``checkpoint`` when its config ``other`` has another model preset or data than
+    ``cfg`` (a world model of another preset, or trained on other data, cannot be compared on this benchmark)."""
     for section, key in (("model", "preset"), ("model", "overrides"), ("data", "dataset"), ("data", "options")):
         mine, theirs = getattr(getattr(cfg, section), key), getattr(getattr(other, section), key)
         if mine != theirs:
@@ -157,10 +156,12 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = eval_config(checkpoint, overrides)
+    world = load_world_model(checkpoint)  # each world model file is read once, here
+    cfg = with_overrides(world.config, overrides, checkpoint)
     given = {k: v for k, v in (baseline_checkpoints or {}).items() if v}
+    baseline_worlds = {name: load_world_model(path) for name, path in given.items()}
     for name, path in given.items():
-        check_same_setup(name, path, cfg)
+        check_same_setup(name, path, cfg, baseline_worlds[name].config)
     if only is not None and only not in ONLY:
         raise ValueError(f"argument 'only' must be one of {ONLY} or None, got {only!r}")
     device = pick_device(cfg.run.device)
@@ -197,9 +198,9 @@ def run_benchmark(checkpoint, out_dir, overrides: Sequence[str] = (), renderer: 
             oracle(sample, frame_rays(sample, device, horizons, period, ray_stride, f"window {index}")[0])
         print(f"oracle depths of {len(indices)} windows in {out / 'oracle'} ({oracle.reused} of them there already)")
         return {}
-    world = load_world_model(checkpoint, device)
-    uno = world.model
-    world_models = {"UnO": uno, **{name: load_model(given[name], device) for name in BASELINES if name in given}}
+    uno = world.model.to(device)
+    world_models = {"UnO": uno, **{name: baseline_worlds[name].model.to(device) for name in BASELINES
+                                   if name in given}}
 
     methods, renderer_fits = {}, {}
     if oracle is not None:

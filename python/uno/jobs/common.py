@@ -5,7 +5,7 @@ from pathlib import Path
 from typing import Optional, Sequence, Union
 
 from uno.loading.config import TrainConfig, apply_override, from_dict
-from uno.loading.models import load_world_model
+from uno.loading.models import load_world_config
 
 HELD_OUT_SEED_OFFSET = 10_000  # held-out synthetic logs: seeds training seed + 10 000 + i, which no training log uses
 RAYTRACING_VOXEL = 0.2  # metres: the RayTracing baseline's voxel
@@ -17,9 +17,15 @@ BASELINE_FOLDER = {"Unbalanced UnO": "unbalanced_uno", "Free-Space-Rendering": "
 
 
 def eval_config(checkpoint: Union[str, Path], overrides: Sequence[str] = ()) -> TrainConfig:
-    """The training config of a world model file (checkpoint or weights, ``load_world_model``) with
-    ``overrides`` of its data or run sections; an override of ``model.*`` is refused (the model is the file's)."""
-    tree = load_world_model(checkpoint).config.to_dict()
+    """The training config of a world model file (checkpoint or weights, ``load_world_config``) with
+    ``overrides`` of its data or run sections (``with_overrides``)."""
+    return with_overrides(load_world_config(checkpoint), overrides, checkpoint)
+
+
+def with_overrides(config: TrainConfig, overrides: Sequence[str], checkpoint) -> TrainConfig:
+    """``config`` (of the world model file ``checkpoint``) with ``overrides`` of its data or run sections; an
+    override of ``model.*`` is refused (the model is the file's)."""
+    tree = config.to_dict()
     for item in overrides:
         if item.startswith("model."):
             raise ValueError(f"override '{item}': the model is the checkpoint's ({checkpoint}); overrides may "

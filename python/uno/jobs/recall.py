@@ -13,11 +13,11 @@ import torch
 from uno.eval.forecast import held_out_windows
 from uno.eval.occupancy import model_predictor
 from uno.eval.recall import RecallConfig, evaluate_recall, write_results
-from uno.jobs.common import eval_config, held_out_seed
+from uno.jobs.common import held_out_seed, with_overrides
 from uno.loading.build import build_dataset
 from uno.loading.config import TrainConfig
 from uno.loading.device import pick_device
-from uno.loading.models import load_model
+from uno.loading.models import load_world_model
 
 
 def _history(cfg: TrainConfig) -> tuple:
@@ -67,7 +67,8 @@ def run_recall(checkpoints: Dict[str, str], out_dir, cfg: RecallConfig = RecallC
     """
     if not checkpoints:
         raise ValueError("argument 'checkpoints' is empty: name at least one NAME=PATH")
-    configs = {name: eval_config(path, overrides) for name, path in checkpoints.items()}
+    worlds = {name: load_world_model(path) for name, path in checkpoints.items()}  # each file read once
+    configs = {name: with_overrides(world.config, overrides, checkpoints[name]) for name, world in worlds.items()}
     first = next(iter(configs.values()))
     for name, c in configs.items():
         if _history(c) != _history(first):
@@ -78,7 +79,7 @@ def run_recall(checkpoints: Dict[str, str], out_dir, cfg: RecallConfig = RecallC
     indices, how = held_out_windows(dataset, windows)
     split += f"; {how}: {len(indices)} of {len(dataset)} windows"
     print(f"geometric occupancy eval on {split}: {', '.join(checkpoints)}", flush=True)
-    models = {name: load_model(path, dev) for name, path in checkpoints.items()}
+    models = {name: world.model.to(dev) for name, world in worlds.items()}
     for name, model in models.items():
         check_roi(name, model.cfg, cfg)
     predictors = {name: (lambda sample, m=m: model_predictor(m, torch.as_tensor(sample["points"]), dev,

@@ -8,10 +8,11 @@ from uno.loading.build import build_dataset, build_model
 from uno.loading.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from uno.loading.config import TrainConfig, load_config, preset_names
 from uno.loading.device import pick_device
-from uno.loading.models import WorldModel, load_bev_model, load_model, load_world_model
+from uno.loading.models import WorldModel, load_bev_model, load_model, load_world_config, load_world_model
 
 __all__ = [
     "CheckpointError", "TrainConfig", "WorldModel", "build_dataset", "build_model", "load_bev_model",
-    "load_checkpoint", "load_config", "load_model", "load_world_model", "pick_device", "preset_names",
+    "load_checkpoint", "load_config", "load_model", "load_world_config", "load_world_model", "pick_device",
+    "preset_names",
     "save_checkpoint",
 ]

@@ -21,7 +21,7 @@ from uno.loading.build import build_bev_model, build_model
 from uno.loading.checkpoint import load_checkpoint
 from uno.loading.config import DataSection, ModelSection, TrainConfig, from_dict
 from uno.loading.finetune_config import FinetuneConfig, config_from_checkpoint
-from uno.model.weights import load_weights, resolve
+from uno.model.weights import load_weights, read_header, resolve
 
 
 @dataclass
@@ -49,13 +49,27 @@ def load_world_model(path: Union[str, Path], device: Union[str, torch.device] = 
         config = _weights_config(header)
         return WorldModel(model, config, dict(header["window"]), int(header["info"].get("steps", 0)), path)
     state = load_checkpoint(path)
-    if "bev" in state["config"]:
-        raise ValueError(f"checkpoint '{path}' is a BEV fine-tuning checkpoint (`uno finetune`), not a world "
-                         f"model: score it with `uno eval-bev`")
-    config = from_dict(TrainConfig, state["config"], "")
+    config = _checkpoint_config(state, path)
     window = training_window(config)
     return WorldModel(model_of(state, device), config, {"history": window.history, "interval_s": window.interval_s},
                       int(state["step"]), path)
+
+
+def load_world_config(path: Union[str, Path]) -> TrainConfig:
+    """The training config of a world model file (as ``load_world_model`` gives it) without building the model:
+    a weights file's header alone, or a checkpoint's config."""
+    path = resolve(path)
+    if path.suffix == ".safetensors":
+        return _weights_config(read_header(path))
+    return _checkpoint_config(load_checkpoint(path), path)
+
+
+def _checkpoint_config(state: dict, path: Path) -> TrainConfig:
+    """The ``TrainConfig`` of a world model's checkpoint; ValueError for a BEV fine-tuning checkpoint."""
+    if "bev" in state["config"]:
+        raise ValueError(f"checkpoint '{path}' is a BEV fine-tuning checkpoint (`uno finetune`), not a world "
+                         f"model: score it with `uno eval-bev`")
+    return from_dict(TrainConfig, state["config"], "")
 
 
 def load_model(path: Union[str, Path], device: Union[str, torch.device] = "cpu") -> torch.nn.Module:

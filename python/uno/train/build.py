@@ -93,9 +93,8 @@ def check_validation(cfg: TrainConfig) -> None:
 
 def held_out_objective(cfg: TrainConfig) -> Optional[HeldOutObjective]:
     """The run's held-out objective (``run.validation_windows`` windows of the validation logs or folder), or
-    None when ``run.validation_windows`` is 0."""
+    None when ``run.validation_windows`` is 0; ``check_validation`` has passed (``build_trainer`` runs it first)."""
     run = cfg.run
-    check_validation(cfg)
     if run.validation_windows == 0:
         return None
     if cfg.data.dataset == "synthetic":

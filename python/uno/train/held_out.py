@@ -14,6 +14,7 @@ from typing import Dict, List, Optional, Sequence
 import torch
 
 from uno.train.distributed import all_reduce_sum
+from uno.train.trainer import regular_checkpoint
 
 VALIDATION_SEED_OFFSET = 30_000  # validation logs: seeds no training (+0), test (+10 000) or BEV (+20 000) log uses
 
@@ -49,8 +50,7 @@ class HeldOutObjective:
         return total / count
 
     def __call__(self, trainer, writer) -> bool:
-        regular = trainer.step % trainer.cfg.run.checkpoint_every == 0 or trainer.step == trainer.cfg.optim.total_steps
-        if regular and not (self.history and self.history[-1][0] == trainer.step):
+        if regular_checkpoint(trainer.step, trainer.cfg) and not (self.history and self.history[-1][0] == trainer.step):
             value = self.value(trainer)
             self.history.append([trainer.step, value])
             if writer is not None:

@@ -72,6 +72,13 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
 
 
+def regular_checkpoint(step: int, cfg: TrainConfig) -> bool:
+    """Whether ``step`` is one of the schedule's checkpoint steps (every ``run.checkpoint_every`` and the last): a
+    validator measures there only, so that a run cut short by ``fit(until_step)`` and resumed makes the same
+    checks as an uninterrupted one."""
+    return step % cfg.run.checkpoint_every == 0 or step == cfg.optim.total_steps
+
+
 def bce_objective(logits: torch.Tensor, labels: torch.Tensor) -> tuple:
     """UnO's objective: (mean BCE, class hits [2, 2])."""
     return occupancy_bce(logits, labels), class_hits(logits.detach(), labels)

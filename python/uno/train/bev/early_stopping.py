@@ -8,7 +8,7 @@ import torch
 
 from uno.train.bev.batch import bev_inputs
 from uno.train.distributed import all_reduce_sum
-from uno.train.trainer import Trainer
+from uno.train.trainer import Trainer, regular_checkpoint
 
 
 class EarlyStopping:
@@ -45,10 +45,7 @@ class EarlyStopping:
         return total / count
 
     def __call__(self, trainer: Trainer, writer) -> bool:
-        # Only at the regular checkpoint steps: a run cut short by fit(until_step) and resumed must make
-        # the same checks as an uninterrupted one.
-        regular = trainer.step % trainer.cfg.run.checkpoint_every == 0 or trainer.step == trainer.cfg.optim.total_steps
-        if self.stopped or not regular:
+        if self.stopped or not regular_checkpoint(trainer.step, trainer.cfg):
             return self.stopped or self._past_deadline()
         loss = self.loss(trainer)
         self.history.append([trainer.step, loss])

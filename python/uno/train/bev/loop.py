@@ -30,7 +30,7 @@ from uno.data.labelled import LabelledWindows, budget_indices, class_list
 from uno.loading.build import build_bev_model, cached_dataset, check_region, model_config
 from uno.loading.checkpoint import load_checkpoint
 from uno.loading.finetune_config import FinetuneConfig, finetune_config_names, load_finetune_config
-from uno.loading.models import load_world_model
+from uno.loading.models import load_world_config, load_world_model
 from uno.train.bev.batch import BevQueryBatch, validation_samples
 from uno.train.bev.early_stopping import EarlyStopping
 from uno.train.distributed import DistInfo
@@ -131,7 +131,7 @@ def finetune_overrides(out: Optional[str], labels: Optional[str], frozen: bool, 
 def default_config_name(checkpoint: Optional[str], head: Optional[str]) -> str:
     """The shipped fine-tuning config named after the checkpoint's model preset (``small`` without one)."""
     if checkpoint and (head or "bev") == "bev":
-        preset = load_world_model(checkpoint).config.model.preset
+        preset = load_world_config(checkpoint).model.preset
         if preset not in finetune_config_names():
             raise ValueError(f"no shipped fine-tuning config for model preset {preset!r} (have "
                              f"{finetune_config_names()}); give --config")
