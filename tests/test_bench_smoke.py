@@ -48,8 +48,7 @@ for run in runs:
 @pytest.mark.slow  # about 14 s of CPU time in all
 def test_bench_scripts_run_on_the_cpu():
     runs = ["\x1f".join([script] + args) for script, (args, _) in RUNS.items()]
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "python"), str(ROOT)]),
-           "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}  # uno and uno_ext as installed (the source tree has no uno_ext._C)
     proc = subprocess.run([sys.executable, "-c", RUNNER, str(BENCH)] + runs, env=env,
                           capture_output=True, text=True, timeout=300)
     out = proc.stdout

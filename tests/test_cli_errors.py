@@ -78,6 +78,12 @@ CASES = [
     (["weights", "--checkpoint", "{corrupt}", "--out", "{root}/w.safetensors"], 1, "uno weights",
      "is truncated or corrupt"),
     (["info", "--preset", "huge"], 2, "uno info", "invalid choice: 'huge'"),
+    (["reproduce", "--preset", "huge", "--out", "{root}/s", "--work", "{root}/w"], 1, "uno reproduce",
+     "argument 'preset' must be one of ['cpu', 'medium']"),
+    (["reproduce", "--stage", "train", "--out", "{root}/s", "--work", "{root}/w"], 1, "uno reproduce",
+     "argument 'stage' must be one of"),
+    (["reproduce", "--stage", "recall", "--out", "{root}/s", "--work", "{root}/w"], 1, "uno reproduce",
+     "weights/uno.safetensors does not exist: stage 'pretrain-uno' makes it"),
 ]
 
 

@@ -17,7 +17,7 @@ from uno.train.losses import occupancy_bce
 
 TINY = ["optim.total_steps=4", "optim.warmup_steps=0", "loss.n_pos=256", "loss.n_neg=256", "run.progress=false",
         "run.checkpoint_every=2", "data.options.logs=1", "data.options.world.duration_s=5.0", "data.num_workers=0",
-        "run.validation_windows=2", "run.validation_logs=1"]
+        "run.validation_windows=2", "run.validation_logs=1", "run.device=cpu"]  # the checks below run on the CPU
 
 
 def test_the_change_over_the_last_doubling():

@@ -11,7 +11,7 @@ from uno.loading.config import load_config
 from uno.train.build import build_trainer
 
 TINY = ["optim.total_steps=2", "optim.warmup_steps=0", "data.options.logs=1", "data.num_workers=0",
-        "run.progress=false"]
+        "run.progress=false", "run.device=cpu"]  # the checks below run on the CPU
 
 
 @pytest.fixture(scope="module", params=["depth_rendering", "free_space_rendering"])

@@ -402,6 +402,26 @@ def weights(args: argparse.Namespace) -> None:
     export_weights(args.checkpoint, args.out, notes, bf16=args.bf16)
 
 
+def _reproduce_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="cpu", help="the study's preset: cpu (2 CPU cores, about 2 hours) or medium "
+                                                   "(one GPU)")
+    p.add_argument("--out", help="study folder (default: docs/results/synthetic_<preset>)")
+    p.add_argument("--work", help="work folder: checkpoints and caches (default: runs/synthetic_<preset>)")
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--stage", help="run this stage only (see --list)")
+    p.add_argument("--minutes", type=float, help="pause cleanly after this many minutes; run again to go on")
+    p.add_argument("--list", action="store_true", help="list the stages, done or not, and stop")
+
+
+def reproduce(args: argparse.Namespace) -> None:
+    """The whole study on the synthetic world, stage by stage, resumable (uno.jobs.reproduce)."""
+    from uno.jobs.reproduce import run_reproduce
+
+    run_reproduce(args.preset, args.out or f"docs/results/synthetic_{args.preset}",
+                  args.work or f"runs/synthetic_{args.preset}", device=args.device, minutes=args.minutes,
+                  stage=args.stage, list_only=args.list)
+
+
 def _info_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="paper", choices=sorted(MODEL_PRESETS),
                    help="model preset whose parameters to count")
@@ -458,6 +478,8 @@ VERBS: Dict[str, Verb] = {
     "export": Verb("torch.export program (.pt2) of encode + decode with the uno ops", _export_arguments, export),
     "weights": Verb("training checkpoint -> weights-only .safetensors + provenance .txt", _weights_arguments,
                     weights),
+    "reproduce": Verb("the whole study: every finding of the paper on the synthetic world (resumable stages)",
+                      _reproduce_arguments, reproduce),
     "info": Verb("versions, native ops and devices, parameter counts", _info_arguments, info),
 }
 

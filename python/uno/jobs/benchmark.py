@@ -40,7 +40,7 @@ from uno.eval.forecast import (
 )
 from uno.eval.pointcloud_metrics import MODES
 from uno.eval.ray_training import fit_renderers
-from uno.jobs.common import BASELINES, RAYTRACING_VOXEL, with_overrides
+from uno.jobs.common import BASELINES, RAYTRACING_VOXEL, held_out_data, with_overrides
 from uno.jobs.common import held_out_seed as held_out_seed_of
 from uno.loading.build import build_dataset
 from uno.loading.config import TrainConfig
@@ -129,7 +129,7 @@ def _renderers(models: Dict[str, tuple], rcfg: RendererConfig, cfg: TrainConfig,
 def _held_out(cfg: TrainConfig, eval_root: Optional[str], held_out_seed: Optional[int]):
     seed = held_out_seed_of(cfg, held_out_seed)
     if cfg.data.dataset == "synthetic":
-        held_out = build_dataset(cfg.data, seed)
+        held_out = build_dataset(held_out_data(cfg), seed)
         return held_out, f"synthetic held-out logs (seeds {seed}-{seed + len(held_out.logs) - 1})"
     if not eval_root:
         raise ValueError(f"argument 'eval_root' must name the {cfg.data.dataset} split to evaluate")

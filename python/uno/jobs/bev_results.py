@@ -49,6 +49,7 @@ FINETUNE = {"uno": ("UnO", "bev", False), "uno_frozen": ("UnO frozen", "bev", Tr
             "implicito": ("ImplicitO", "implicito", False), "mp3": ("MP3", "mp3", False)}
 BUDGETS = ("1", "10", "100", "1000", "all")
 ABLATION_BUDGET = "100"  # the paper fine-tunes each pre-trained model on 100 frames, encoder frozen
+CLAIM_REFERENCE = "UnO, 10 frames"  # Fig. 3: UnO with 10 labelled frames beats the baselines with all labels
 
 
 class _Deadline:
@@ -158,7 +159,11 @@ def report(out: Path) -> Dict:
             r["mAP_difference_to_uno"] = _difference(windows.get(r["budget"], {}), label, "UnO")
     for label, r in ablation.items():
         r["mAP_difference_to_uno"] = _difference(ablation_windows, label, "UnO")
-    result = {"fig3": rows, "table2_bev": ablation}
+    # Fig. 3's claim: UnO fine-tuned on 10 labelled frames against each baseline trained on all of them.
+    uno_10 = windows.get("10", {}).get("UnO")
+    claim = {label: _difference({label: windows["all"][label], CLAIM_REFERENCE: uno_10}, label, CLAIM_REFERENCE)
+             for label in ("ImplicitO", "MP3") if uno_10 and label in windows.get("all", {})}
+    result = {"fig3": rows, "table2_bev": ablation, "fig3_claim": claim}
     (out / "bev_results.json").write_text(json.dumps(result, indent=2))
     md = report_markdown(result)
     (out / "bev_results.md").write_text(md)
@@ -189,6 +194,10 @@ def report_markdown(result: Dict) -> str:
     for label, r in ablation.items():
         lines.append(f"| {label} | {fmt(r['mAP'])} | {_span(r['mAP_difference_to_uno'])} | {fmt(r['soft_iou'])} | "
                      f"{r['grid']} |")
+    if result.get("fig3_claim"):
+        lines += ["", "## Fig. 3's claim: the baselines with all labels against UnO with 10", "",
+                  "| baseline, all labelled frames | mAP - mAP of UnO fine-tuned on 10 frames [95%] |", "|---|---|"]
+        lines += [f"| {label} | {_span(interval)} |" for label, interval in result["fig3_claim"].items()]
     lines += ["", "Intervals: paired bootstrap over the evaluated windows (1000 resamples, "
               "`uno.eval.bev_metrics.paired_bootstrap`), against UnO fine-tuned at the same budget (Fig. 3) or "
               "UnO's pre-training (Table 2); percentage points; '-' for UnO itself or runs on other windows."]

@@ -1,10 +1,11 @@
 """What the jobs share: the held-out split's seeds, the world models of the benchmark and the loss mode each
 trains with, and the training config of a model file as an evaluation reads it."""
 
+import dataclasses
 from pathlib import Path
 from typing import Optional, Sequence, Union
 
-from uno.loading.config import TrainConfig, apply_override, from_dict
+from uno.loading.config import DataSection, TrainConfig, apply_override, from_dict
 from uno.loading.models import load_world_config
 
 HELD_OUT_SEED_OFFSET = 10_000  # held-out synthetic logs: seeds training seed + 10 000 + i, which no training log uses
@@ -32,6 +33,15 @@ def with_overrides(config: TrainConfig, overrides: Sequence[str], checkpoint) ->
                              f"not change it")
         apply_override(tree, item)
     return from_dict(TrainConfig, tree, "")
+
+
+def held_out_data(cfg: TrainConfig, data: Optional[DataSection] = None) -> DataSection:
+    """``data`` (default ``cfg.data``) as the synthetic held-out split reads it: ``cfg.run.held_out_logs`` logs when
+    that is set, else as many as the training data's."""
+    data = data or cfg.data
+    if data.dataset != "synthetic" or cfg.run.held_out_logs <= 0:
+        return data
+    return dataclasses.replace(data, options={**data.options, "logs": cfg.run.held_out_logs})
 
 
 def held_out_seed(cfg: TrainConfig, seed: Optional[int] = None) -> int:

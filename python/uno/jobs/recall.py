@@ -13,7 +13,7 @@ import torch
 from uno.eval.forecast import held_out_windows
 from uno.eval.occupancy import model_predictor
 from uno.eval.recall import RecallConfig, evaluate_recall, write_results
-from uno.jobs.common import held_out_seed, with_overrides
+from uno.jobs.common import held_out_data, held_out_seed, with_overrides
 from uno.loading.build import build_dataset
 from uno.loading.config import TrainConfig
 from uno.loading.device import pick_device
@@ -35,7 +35,7 @@ def eval_dataset(cfg: TrainConfig, eval_root: Optional[str], horizon: float, see
     data = dataclasses.replace(cfg.data, options=options)
     seed = held_out_seed(cfg, seed)
     if cfg.data.dataset == "synthetic":
-        return build_dataset(data, seed), f"synthetic held-out logs (seeds {seed}+)"
+        return build_dataset(held_out_data(cfg, data), seed), f"synthetic held-out logs (seeds {seed}+)"
     if not eval_root:
         raise ValueError(f"argument 'eval_root' must name the {cfg.data.dataset} split to evaluate")
     return build_dataset(dataclasses.replace(data, root=eval_root), cfg.run.seed), \

@@ -47,11 +47,17 @@ def slim_checkpoint(checkpoint, out, bf16: bool = False) -> int:
     weights file, as a training checkpoint without optimizer state; returns its size in bytes.
     ``load_model`` casts the weights back to float32."""
     world = load_world_model(checkpoint)
-    model = {k: v.to(torch.bfloat16) if bf16 and v.is_floating_point() else v
-             for k, v in world.model.state_dict().items()}
-    save_checkpoint(out, {"model": model, "optimizer": {}, "scheduler": {}, "step": world.step, "sampler": {},
-                          "rng": rng_state(), "config": world.config.to_dict()})
-    size = Path(out).stat().st_size
+    size = write_slim(out, world.model.state_dict(), world.step, world.config.to_dict(), bf16)
     print(f"{out} ({size / 1e6:.1f} MB, {'bfloat16' if bf16 else 'float32'} weights of step {world.step}, "
           f"no optimizer state)")
     return size
+
+
+def write_slim(out, model_state: Mapping[str, torch.Tensor], step: int, config: dict, bf16: bool = False) -> int:
+    """Writes ``out``: ``model_state`` (bfloat16 with ``bf16``), ``config`` (a training config's dict) and
+    ``step`` as a training checkpoint without optimizer state; returns its size in bytes."""
+    model = {k: v.detach().to("cpu", torch.bfloat16 if bf16 and v.is_floating_point() else v.dtype)
+             for k, v in model_state.items()}
+    save_checkpoint(out, {"model": model, "optimizer": {}, "scheduler": {}, "step": step, "sampler": {},
+                          "rng": rng_state(), "config": config})
+    return Path(out).stat().st_size

@@ -95,6 +95,8 @@ class RunSection:
     validation_windows: int = 0
     validation_logs: int = 2  # synthetic logs it spreads over (seeds uno.train.held_out.VALIDATION_SEED_OFFSET+)
     validation_root: str = ""  # real data: the folder of the validation split
+    # Synthetic logs the evaluations score (seeds uno.jobs.common.held_out_seed+); 0 = as many as the training data's
+    held_out_logs: int = 0
 
 
 @dataclass

@@ -76,7 +76,7 @@ class ModelConfig:
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "ModelConfig":
-        """The named preset (``paper`` or ``small``) with optional field overrides."""
+        """The named preset (``paper``, ``medium``, ``small`` or ``cpu``) with optional field overrides."""
         return named_preset(PRESETS, name, "ModelConfig.preset", **overrides)
 
     @property
@@ -137,6 +137,14 @@ PRESETS = {
     # 0.3125 m -> 128 x 128 cells, Z of 32 x 32 x 32.
     "small": ModelConfig(
         x_range=(-16.0, 24.0), y_range=(-20.0, 20.0), z_range=(-3.0, 5.0), voxel_size=0.3125,
+        features=32, point_mlp_widths=(16, 32), dynamic_kernels=2, se_reduction=4, dropout=0.0,
+        msda_layers=1, msda_heads=4, msda_points=4, msda_ffn=64, decoder_width=32,
+    ),
+    # The CPU study's (docs/results/synthetic_cpu): the small architecture over a 48 m x 48 m ROI
+    # (x -16..32 m, y -24..24 m: every ray of the `cpu` synthetic rig, which sees 14 m, over a 3 s horizon)
+    # at 0.75 m -> 64 x 64 cells, Z of 16 x 16 x 32: about 4 steps/s of batch 2 on two CPU cores.
+    "cpu": ModelConfig(
+        x_range=(-16.0, 32.0), y_range=(-24.0, 24.0), z_range=(-3.0, 5.0), voxel_size=0.75,
         features=32, point_mlp_widths=(16, 32), dynamic_kernels=2, se_reduction=4, dropout=0.0,
         msda_layers=1, msda_heads=4, msda_points=4, msda_ffn=64, decoder_width=32,
     ),

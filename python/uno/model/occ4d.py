@@ -72,7 +72,7 @@ class Occ4DConfig:
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "Occ4DConfig":
-        """The named preset (``paper`` or ``small``) with optional field overrides."""
+        """The named preset (``paper``, ``small`` or ``cpu``) with optional field overrides."""
         return named_preset(PRESETS, name, "Occ4DConfig.preset", **overrides)
 
     @property
@@ -94,6 +94,10 @@ PRESETS = {
     "small": Occ4DConfig(x_range=(-20.0, 20.0), y_range=(-20.0, 20.0), z_range=(-2.0, 4.0),
                          voxel_size=0.4, history=3, widths=(16, 32, 64), render_step=0.4,
                          max_depth=40.0, rays_per_window=2048),
+    # The CPU study's: the `cpu` UnO's 48 m x 48 m ROI, 6 m high, at 0.6 m (80 x 80 x 10 cells), 18 m deep.
+    "cpu": Occ4DConfig(x_range=(-16.0, 32.0), y_range=(-24.0, 24.0), z_range=(-2.0, 4.0),
+                       voxel_size=0.6, history=3, widths=(16, 32, 64), render_step=0.3,
+                       max_depth=18.0, rays_per_window=2048),
 }
 
 

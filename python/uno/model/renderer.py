@@ -54,7 +54,8 @@ class RendererConfig:
     def preset(cls, name: str, **overrides) -> "RendererConfig":
         """``paper`` (2000 points at 0.1 m, 256 features, 90 rays per future sweep) or ``small`` (256
         points at 0.2 m for the small model's 40 m ROI, 64 features, 16 rays per sweep: CPU runs) or
-        ``medium`` (the paper's head, larger inference chunks: for the medium model on a GPU)."""
+        ``medium`` (the paper's head, larger inference chunks: for the medium model on a GPU) or ``cpu`` (the
+        small head at 0.075 m, 19 m deep: the 14 m rig of the CPU study)."""
         return named_preset(PRESETS, name, "RendererConfig.preset", **overrides)
 
     @property
@@ -73,6 +74,8 @@ class RendererConfig:
 PRESETS = {"paper": RendererConfig(),
            "small": RendererConfig(n_points=256, step=0.2, width=64, rays_per_sweep=16, chunk_rays=64, val_windows=4,
                                    eval_every=20, patience=3, max_steps=400),
+           "cpu": RendererConfig(n_points=256, step=0.075, width=64, rays_per_sweep=16, chunk_rays=1024, val_windows=4,
+                                 eval_every=20, patience=3, max_steps=400),
            "medium": RendererConfig(chunk_rays=2048)}
 
 

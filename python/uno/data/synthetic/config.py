@@ -93,7 +93,8 @@ class SyntheticConfig:
     @classmethod
     def preset(cls, name: str) -> "SyntheticConfig":
         """``paper``: AV2-like rig (2 x 32 beams, 1800 columns, ~100k points per sweep);
-        ``small``: a light rig and short logs for CPU runs and tests."""
+        ``small``: a light rig and short logs for CPU runs and tests; ``cpu``: the small rig with a 14 m
+        range and a slow ego (the CPU study's)."""
         return named_preset(PRESETS, name, "SyntheticConfig.preset")
 
 
@@ -101,4 +102,10 @@ PRESETS = {"paper": SyntheticConfig(),
            "small": SyntheticConfig(world=replace(WorldConfig(), duration_s=8.0),
                                     lidar=replace(LidarConfig(), beams=16, columns=500),
                                     window=WindowConfig(history=3, interval_s=0.3, horizon_s=1.0), logs=2,
-                                    cache_sweeps=True)}
+                                    cache_sweeps=True),
+           # The CPU study's rig: the small rig seeing 14 m from an ego driving 2-4 m/s, so that every
+           # return of a 3 s window lies inside the `cpu` model's ROI (uno.model.config).
+           "cpu": SyntheticConfig(world=replace(WorldConfig(), duration_s=8.0, ego_speed=(2.0, 4.0)),
+                                  lidar=replace(LidarConfig(), beams=16, columns=500, max_range_m=14.0),
+                                  window=WindowConfig(history=3, interval_s=0.3, horizon_s=3.0, future_stride=5),
+                                  logs=2, cache_sweeps=True)}
