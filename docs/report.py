@@ -22,6 +22,7 @@ from typing import Callable, Dict, List
 from uno.eval.forecast import COLUMNS, LABELS, ROWS, bootstrap_tables
 from uno.eval.recall import format_table
 from uno.jobs.bev_results import report_markdown
+from uno.jobs.reproduce import STAGE_NAMES, WORLD_MODELS
 
 ROOT = Path(__file__).resolve().parents[1]
 BLOCK = re.compile(r"(<!-- report: (?P<name>[\w-]+) (?P<json>\S+) -->\n)(?P<body>.*?)(<!-- /report -->)", re.S)
@@ -88,9 +89,44 @@ def demo_tables(score: Dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def convergence_table(study: Dict) -> str:
+    """``uno reproduce``'s ``study.json``: each world model's steps, held-out objective at the last step and at
+    half of it, the change over that doubling and whether it is under the tolerance."""
+    lines = ["| world model | steps | held-out objective | at half the steps | change | converged | wall min |",
+             "|---|---:|---:|---:|---:|---|---:|"]
+    for name, label in WORLD_MODELS.items():
+        entry = study["stages"].get(f"pretrain-{name}")
+        if not entry or not entry.get("done"):
+            lines.append(f"| {label} | not trained | | | | | |")
+            continue
+        last_step, last = entry["history"][-1]
+        half = [v for s, v in entry["history"] if s <= last_step / 2][-1]
+        lines.append(f"| {label} | {entry['steps']} | {last:.4f} | {half:.4f} | "
+                     f"{100 * entry['change_over_last_doubling']:.1f}% | "
+                     f"{'yes' if entry['converged'] else 'no'} (< {100 * entry['tolerance']:g}%) | "
+                     f"{entry['wall_s'] / 60:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def stages_table(study: Dict) -> str:
+    """``study.json``'s stages: wall minutes and the machine of each one done, and the total."""
+    lines = ["| stage | wall min | machine |", "|---|---:|---|"]
+    total = 0.0
+    for name in STAGE_NAMES:
+        entry = study["stages"].get(name, {})
+        if entry.get("done"):
+            total += entry["wall_s"]
+            lines.append(f"| {name} | {entry['wall_s'] / 60:.1f} | {entry['machine']} |")
+        else:
+            lines.append(f"| {name} | not done | |")
+    lines.append(f"| all stages done | {total / 60:.1f} | |")
+    return "\n".join(lines) + "\n"
+
+
 GENERATORS: Dict[str, Callable[[Dict], str]] = {
     "pointcloud-table": pointcloud_table, "pointcloud-differences": pointcloud_differences,
     "recall-table": recall_table, "bev-tables": bev_tables, "demo-tables": demo_tables,
+    "convergence-table": convergence_table, "stages-table": stages_table,
 }
 
 
