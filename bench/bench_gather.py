@@ -141,7 +141,11 @@ def check(levels, variants):
                 print(f"# reference '{name}' left out: {str(e).splitlines()[0]}")
                 del variants[name]
                 continue
-            assert_all_close(plain64, ours64, torch.float64)
+            # grid_sample's normalise / unnormalise round trip moves a location by up to half an ulp of the
+            # map's width (~6e-14 px at 400 px), which the bilinear cross term (|grad_loc| up to ~70) turns
+            # into ~4e-12 on grad_loc: 1e-10 leaves a margin; our own reference keeps 1e-12.
+            for a, e in zip(plain64, ours64, strict=True):
+                torch.testing.assert_close(a, e, atol=1e-10, rtol=1e-12)
             torch.testing.assert_close(plain.double(), ours[0].double(), **tol)
     if not variants:
         raise RuntimeError("bench_gather: no plain F.grid_sample reference ran")

@@ -26,6 +26,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 import uno_ext  # noqa: E402
 from common import Table, copy_bandwidth, describe, parse_args, timeit  # noqa: E402
+from test_gather import TOLERANCE  # noqa: E402
 from test_msda_gather import (assert_all_close, attention_inputs, grid_sample_msda,  # noqa: E402
                               output_and_grads)
 
@@ -65,7 +66,8 @@ def check(value, shapes, loc, weight):
     # grid_sample's normalised locations round in float32 (~1e-5 pixels): float16's tolerance.
     loose = torch.bfloat16 if value.dtype == torch.bfloat16 else torch.float16
     for baseline in (per_level_gather, grid_sample_msda):
-        assert_all_close([baseline(value, shapes, loc, weight)], [out], loose)
+        torch.testing.assert_close(baseline(value, shapes, loc, weight).double(), out.double(), **TOLERANCE[loose],
+                                   msg=lambda m, name=baseline.__name__: f"{name}: {m}")
 
 
 def forward_of(fn, inputs, shapes):

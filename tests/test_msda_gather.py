@@ -70,8 +70,10 @@ def grid_sample_msda(value, shapes, loc, weight):
     batch, F.grid_sample at normalised locations, weighted and summed."""
     B, _, heads, D = value.shape
     Q, L, P = loc.shape[1], loc.shape[3], loc.shape[4]
-    # torch's CPU grid_sample corrupted memory on bfloat16 maps (torch 2.13): float32 there.
-    dtype = torch.float32 if value.device.type == "cpu" and value.element_size() < 4 else value.dtype
+    # Reduced-precision maps are sampled in float32 on every device: grid_sample takes its grid in the map's
+    # dtype, and a bfloat16 grid in [-1, 1] moves a sample by up to 0.4 px on a 400-px level (and torch's CPU
+    # grid_sample corrupted memory on bfloat16 maps, torch 2.13).
+    dtype = torch.float32 if value.element_size() < 4 else value.dtype
     per_level = value.split([r * c for r, c in shapes], dim=1)
     samples = []
     for level, (rows, cols) in enumerate(shapes):
