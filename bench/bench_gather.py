@@ -143,8 +143,14 @@ def check(levels, variants):
                 continue
             # grid_sample's normalise / unnormalise round trip moves a location by up to half an ulp of the
             # map's width (~6e-14 px at 400 px), which the bilinear cross term (|grad_loc| up to ~70) turns
-            # into ~4e-12 on grad_loc: 1e-10 leaves a margin; our own reference keeps 1e-12.
-            for a, e in zip(plain64, ours64, strict=True):
+            # into ~4e-12 on grad_loc: 1e-10 leaves a margin; our own reference keeps 1e-12. A location that
+            # lies on a pixel centre (a kink of the bilinear weights) within that shift may take the
+            # gradient of either side: its grad_loc is left out of this comparison.
+            on_kink = ((as64[1] - 0.5) - (as64[1] - 0.5).round()).abs() < 1e-9
+            smooth = ~on_kink.any(-1, keepdim=True).expand_as(on_kink)
+            for i, (a, e) in enumerate(zip(plain64, ours64, strict=True)):
+                if i == 2:
+                    a, e = a[smooth], e[smooth]
                 torch.testing.assert_close(a, e, atol=1e-10, rtol=1e-12)
             torch.testing.assert_close(plain.double(), ours[0].double(), **tol)
     if not variants:
