@@ -22,7 +22,7 @@ from typing import Callable, Dict, List
 from uno.eval.forecast import COLUMNS, LABELS, ROWS, bootstrap_tables
 from uno.eval.recall import format_table
 from uno.jobs.bev_results import report_markdown
-from uno.jobs.reproduce import STAGE_NAMES, WORLD_MODELS
+from uno.jobs.reproduce import STAGE_NAMES, TOLERANCE, WORLD_MODELS
 
 ROOT = Path(__file__).resolve().parents[1]
 BLOCK = re.compile(r"(<!-- report: (?P<name>[\w-]+) (?P<json>\S+) -->\n)(?P<body>.*?)(<!-- /report -->)", re.S)
@@ -92,7 +92,8 @@ def demo_tables(score: Dict) -> str:
 def convergence_table(study: Dict) -> str:
     """``uno reproduce``'s ``study.json``: each world model's steps, held-out objective at the last step and at
     half of it, the change over that doubling and whether it is under the tolerance."""
-    lines = ["| world model | steps | held-out objective | at half the steps | change | converged | wall min |",
+    lines = ["| world model | steps | held-out objective | at half the steps | change | converged (change < "
+             f"{100 * TOLERANCE:g}%) | wall min |",
              "|---|---:|---:|---:|---:|---|---:|"]
     for name, label in WORLD_MODELS.items():
         entry = study["stages"].get(f"pretrain-{name}")
@@ -103,7 +104,7 @@ def convergence_table(study: Dict) -> str:
         half = [v for s, v in entry["history"] if s <= last_step / 2][-1]
         lines.append(f"| {label} | {entry['steps']} | {last:.4f} | {half:.4f} | "
                      f"{100 * entry['change_over_last_doubling']:.1f}% | "
-                     f"{'yes' if entry['converged'] else 'no'} (< {100 * entry['tolerance']:g}%) | "
+                     f"{'yes' if entry['converged'] else 'no'} | "
                      f"{entry['wall_s'] / 60:.1f} |")
     return "\n".join(lines) + "\n"
 
