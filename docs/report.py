@@ -89,6 +89,84 @@ def demo_tables(score: Dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _side(lo: float, hi: float) -> int:
+    """+1 when a paired interval of (method - UnO) lies above 0, -1 below, 0 when it holds 0."""
+    return 1 if lo > 0 else -1 if hi < 0 else 0
+
+
+def _finding(sides: List[int]) -> str:
+    """The verdict of a claim "UnO is better" over comparisons, each +1 (UnO better), 0 (tied), -1 (worse)."""
+    if any(s < 0 for s in sides):
+        return "does not hold"
+    if all(s > 0 for s in sides):
+        return "holds"
+    return "tied" if len(sides) == 1 else f"tied on {sides.count(0)} of {len(sides)}"
+
+
+def pointcloud_findings(results: Dict) -> str:
+    """Tables 1/3 (UnO's error below every baseline's) and Table 6 (the learned renderer's below every
+    threshold's) as the paper states them: per method and protocol, over the metrics, how many paired intervals of
+    (method - UnO) lie above 0 (UnO better), hold 0 (tied) or lie below (UnO worse), and the verdict."""
+    lines = ["| comparison | paper's finding | protocol | UnO better | tied | UnO worse | verdict |",
+             "|---|---|---|---:|---:|---:|---|"]
+    for mode, b in results["bootstrap"].items():
+        for method, metrics in b["methods"].items():
+            sides = [_side(m["lo"], m["hi"]) for m in metrics.values()]
+            if method.startswith("Oracle"):
+                claim, verdict = "a floor: below UnO", "below UnO" if all(s < 0 for s in sides) else "not below"
+            else:
+                claim = ("Table 6: the learned renderer beats it" if method.startswith("UnO, threshold")
+                         else "Tables 1/3: UnO beats it")
+                verdict = _finding(sides)
+            lines.append(f"| {LABELS.get(method, method)} | {claim} | {mode} | {sides.count(1)} | {sides.count(0)} | "
+                         f"{sides.count(-1)} | {verdict} |")
+    return "\n".join(lines) + "\n"
+
+
+def recall_findings(results: Dict) -> str:
+    """Fig. 4 as the paper states it (UnO's recall at precision 0.7 above every other model's): the paired
+    interval of (method - UnO) in recall over all classes, and the verdict."""
+    lines = ["| model | recall | UnO's recall | recall - UnO's [95%] | verdict |", "|---|---:|---:|---|---|"]
+    methods, boot = results["methods"], results["bootstrap"]["methods"]
+    for method, row in methods.items():
+        if method == "UnO":
+            continue
+        lo, hi = boot[method]["difference"]
+        verdict = _finding([-_side(lo, hi)])
+        lines.append(f"| {method} | {row['recall']:.4f} | {methods['UnO']['recall']:.4f} | [{lo:+.4f}, {hi:+.4f}] | "
+                     f"{verdict} |")
+    return "\n".join(lines) + "\n"
+
+
+def bev_findings(results: Dict) -> str:
+    """Fig. 3 and Table 2's BEV columns as the paper states them: UnO fine-tuned above every baseline at each
+    budget, UnO's pre-training above the others, and UnO with 10 labelled frames above the baselines with all;
+    each from the paired interval of (other - UnO) in mAP."""
+    lines = ["| paper's finding | comparison | mAP - UnO's [95%], points | verdict |", "|---|---|---|---|"]
+    order = {1: "fine-tuned above", 0: "tied", -1: "frozen above"}
+    for label, rows in results["fig3"].items():
+        for r in rows:
+            if r["mAP_difference_to_uno"] is not None:
+                lo, hi = r["mAP_difference_to_uno"]
+                frames = f"{r['frames']} labelled frame{'' if r['frames'] == 1 else 's'}"
+                if label == "UnO frozen":  # the paper shows both, and states no order between them
+                    lines.append(f"| Fig. 3: UnO fine-tuned against frozen (no order stated) | {label}, {frames} | "
+                                 f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {order[-_side(lo, hi)]} |")
+                    continue
+                lines.append(f"| Fig. 3: UnO fine-tuned beats it | {label}, {frames} | "
+                             f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {_finding([-_side(lo, hi)])} |")
+    for label, r in results["table2_bev"].items():
+        if r["mAP_difference_to_uno"] is not None:
+            lo, hi = r["mAP_difference_to_uno"]
+            lines.append(f"| Table 2: UnO's pre-training beats it | {label} | [{100 * lo:+.1f}, {100 * hi:+.1f}] | "
+                         f"{_finding([-_side(lo, hi)])} |")
+    for label, interval in results.get("fig3_claim", {}).items():
+        lo, hi = interval
+        lines.append(f"| Fig. 3: UnO with 10 frames beats it with all labels | {label}, all frames | "
+                     f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {_finding([-_side(lo, hi)])} |")
+    return "\n".join(lines) + "\n"
+
+
 def convergence_table(study: Dict) -> str:
     """``uno reproduce``'s ``study.json``: each world model's steps, held-out objective at the last step and at
     half of it, the change over that doubling and whether it is under the tolerance."""
@@ -128,6 +206,7 @@ GENERATORS: Dict[str, Callable[[Dict], str]] = {
     "pointcloud-table": pointcloud_table, "pointcloud-differences": pointcloud_differences,
     "recall-table": recall_table, "bev-tables": bev_tables, "demo-tables": demo_tables,
     "convergence-table": convergence_table, "stages-table": stages_table,
+    "pointcloud-findings": pointcloud_findings, "recall-findings": recall_findings, "bev-findings": bev_findings,
 }
 
 
