@@ -403,8 +403,8 @@ def weights(args: argparse.Namespace) -> None:
 
 
 def _reproduce_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="cpu", help="the study's preset: cpu (2 CPU cores, about 2 hours) or medium "
-                                                   "(one GPU)")
+    p.add_argument("--preset", default="cpu", help="the study's preset: cpu (two CPU cores; each stage's minutes in "
+                                                   "docs/results/synthetic_cpu) or medium (one GPU)")
     p.add_argument("--out", help="study folder (default: docs/results/synthetic_<preset>)")
     p.add_argument("--work", help="work folder: checkpoints and caches (default: runs/synthetic_<preset>)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))

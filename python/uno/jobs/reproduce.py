@@ -72,7 +72,8 @@ class Study:
 
 STUDIES = {
     "cpu": Study("cpu", "4docc_cpu", "cpu", "cpu", recall_grid=EvalGrid(extent=32.0, voxel=0.25), curve_windows=4,
-                 minutes={"data": 2, "pretrain": 11, "renderers": 5, "pointcloud": 10, "recall": 3, "bev": 5,
+                 # measured on a 2-core AMD EPYC (docs/results/synthetic_cpu/study.json); bev: not yet
+                 minutes={"data": 2, "pretrain": 15, "renderers": 4, "pointcloud": 23, "recall": 1, "bev": 10,
                           "report": 1}),
     "medium": Study("medium", "4docc_medium", "medium", "medium", recall_grid=EvalGrid(extent=80.0), curve_windows=2,
                     minutes={"data": 3, "pretrain": 8, "renderers": 5, "pointcloud": 8, "recall": 4, "bev": 6,
