@@ -29,6 +29,7 @@ import shutil
 import subprocess
 import time
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Dict, List, Optional
 
 import torch
@@ -79,7 +80,7 @@ STUDIES = {
                     minutes={"data": 3, "pretrain": 8, "renderers": 5, "pointcloud": 8, "recall": 4, "bev": 6,
                              "report": 1}),
 }
-WORLD_MODELS = {**{key: label for key, label in PRETRAIN.items()}, "4docc": "4D-Occ"}
+WORLD_MODELS = {**PRETRAIN, "4docc": "4D-Occ"}
 TOLERANCE = 0.03  # converged: the held-out objective changes by less than this over the last doubling of steps
 
 
@@ -167,7 +168,6 @@ def open_study(preset: str, out: Path, work: Path, device: str, deadline: Option
                              f"{preset!r} with code {identity['code_digest']}: give another --out/--work, or remove "
                              f"{folder} and run `uno reproduce --preset {preset}` to make it anew")
     record = records.get(out) or {**identity, "commit": git_commit(), "stages": {}}
-    record["commit"] = record.get("commit") or git_commit()
     ctx = Context(preset, STUDIES[preset], out, work, device, deadline, record)
     save_record(ctx)
     return ctx
@@ -198,21 +198,16 @@ def _require(path: Path, stage: str, ctx: Context) -> Path:
     return path
 
 
-def _finish(ctx: Context, stage: str, started: float, files: List[Path], **facts) -> None:
+def _add_wall(ctx: Context, stage: str, started: float, **facts) -> None:
     entry = ctx.record["stages"].setdefault(stage, {})
     entry.update(facts)
     entry["wall_s"] = round(entry.get("wall_s", 0.0) + time.time() - started, 1)
-    entry["machine"] = machine()
-    entry["commit"] = git_commit()
-    entry["files"] = {p.relative_to(ctx.out).as_posix(): sha256(p) for p in files}
-    entry["done"] = True
     save_record(ctx)
 
 
-def _add_wall(ctx: Context, stage: str, started: float) -> None:
-    entry = ctx.record["stages"].setdefault(stage, {})
-    entry["wall_s"] = round(entry.get("wall_s", 0.0) + time.time() - started, 1)
-    save_record(ctx)
+def _finish(ctx: Context, stage: str, started: float, files: List[Path], **facts) -> None:
+    _add_wall(ctx, stage, started, **facts, machine=machine(), commit=git_commit(), done=True,
+              files={p.relative_to(ctx.out).as_posix(): sha256(p) for p in files})
 
 
 # ------------------------------------------------------------------------------------------------ configs
@@ -357,8 +352,6 @@ def stage_renderers(ctx: Context) -> None:
 def stage_pointcloud(ctx: Context) -> None:
     """Tables 1/3/6: every method on every ray of the held-out split, both protocols, paired intervals."""
     started = time.time()
-    for path in (ctx.out / "pointcloud").glob("renderer_*.pt"):
-        _require(path, "renderers", ctx)
     _benchmark(ctx, None)
     folder = ctx.out / "pointcloud"
     for name in ("results.json", "results.md"):
@@ -399,8 +392,8 @@ def stage_bev(ctx: Context, method: str) -> None:
     their bf16 weights, training records and evaluations into the study folder."""
     started = time.time()
     work = _bev_work(ctx)
-    args = dataclasses.make_dataclass("Args", ["config", "override", "grid", "windows", "window_stride"])(
-        ctx.study.bev, [f"run.device={ctx.device}"], None, None, 5)
+    args = SimpleNamespace(config=ctx.study.bev, override=[f"run.device={ctx.device}"], grid=None, windows=None,
+                           window_stride=5)
     stage = "ablation" if method == "ablation" else "finetune"
     jobs = _jobs(stage, None if method == "ablation" else method, work, ctx.study.budgets)
     _stage_runs(jobs, args, {}, ctx.deadline)
@@ -452,6 +445,11 @@ def inputs(ctx: Context, stage: str) -> List[tuple]:
     return world + (renderers if stage == "pointcloud" else [])
 
 
+def _check_inputs(ctx: Context, stage: str) -> None:
+    for path, maker in inputs(ctx, stage):
+        _require(path, maker, ctx)
+
+
 def done(ctx: Context, stage: str) -> bool:
     """Whether ``stage`` finished (its record says so and every file it wrote is there)."""
     entry = ctx.record["stages"].get(stage, {})
@@ -467,25 +465,26 @@ def run_reproduce(preset: str, out, work, device: str = "auto", minutes: Optiona
     if stage is not None and stage not in STAGE_NAMES:
         raise ValueError(f"argument 'stage' must be one of {STAGE_NAMES}, got {stage!r}")
     plan = [(name, run, kind) for name, run, kind in STAGES if (stage is None or name == stage)]
-    for path, maker in inputs(ctx, stage) if stage is not None else []:  # before any work or progress bar
-        _require(path, maker, ctx)
     if list_only:
         for name, _, kind in STAGES:
             print(f"{'done' if done(ctx, name) else '    '}  {name:<22} ~{ctx.study.minutes[kind]:g} min")
         return ctx.record
     todo = [(name, run, kind) for name, run, kind in plan if stage is not None or not done(ctx, name)]
+    if todo:  # the first stage's inputs, before any work or progress bar; the later ones' as each starts
+        _check_inputs(ctx, todo[0][0])
     total = sum(ctx.study.minutes[kind] for _, _, kind in todo)
     bar = tqdm(total=total, desc=f"study {preset}", unit="min", bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} min "
                "estimated [{elapsed} elapsed]")
-    for name, run, kind in todo:
-        left = sum(ctx.study.minutes[k] for n, _, k in todo[todo.index((name, run, kind)):])
+    for i, (name, run, kind) in enumerate(todo):
+        left = sum(ctx.study.minutes[k] for _, _, k in todo[i:])
         tqdm.write(f"== stage {name} (about {ctx.study.minutes[kind]:g} min; about {left:g} min left in the study)")
+        _check_inputs(ctx, name)
         run(ctx)
         if not done(ctx, name):
             tqdm.write(f"paused in stage {name}: run `uno reproduce --preset {preset}` again to go on")
             break
         bar.update(ctx.study.minutes[kind])
-        if ctx.paused and (name, run, kind) != todo[-1]:
+        if ctx.paused and i < len(todo) - 1:
             tqdm.write(f"paused after stage {name} (--minutes): run again to go on")
             break
     bar.close()
