@@ -167,6 +167,36 @@ def bev_findings(results: Dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def reason_findings(summary: Dict) -> str:
+    """A reason test of ``uno reproduce`` (``reasons/<name>/summary.json``): the variant's averages beside the
+    committed models', per comparison and protocol how many paired intervals of (method - variant) put the variant
+    ahead, tied or behind, and recall at precision 0.7 against every world model."""
+    variant, scale = summary["variant"], {key: s for key, _, s in COLUMNS}
+    cells = (("4d-occ", "NFCD"), ("4d-occ", "CD"), ("4d-occ", "AbsRel"), ("4d-occ", "L1"), ("evalkit", "AbsRel"),
+             ("evalkit", "L1"))
+    lines = ["| method | NFCD (m^2) | CD (m^2) | AbsRel 4d-occ (%) | L1 4d-occ (m) | AbsRel evalkit (%) | "
+             "L1 evalkit (m) |", "|---|---:|---:|---:|---:|---:|---:|"]
+    for method in summary["averages"]["4d-occ"]:
+        values = [summary["averages"][mode][method][key] * scale[key] for mode, key in cells]
+        lines.append(f"| {method} | " + " | ".join(f"{v:.3f}" for v in values) + " |")
+    lines += ["", f"The variant: {variant} ({summary['change']}).", "",
+              "| comparison | protocol | variant better | tied | variant worse | the variant beats it |",
+              "|---|---|---:|---:|---:|---|"]
+    for mode, b in summary["bootstrap"].items():
+        for method, metrics in b["methods"].items():
+            sides = [_side(m["lo"], m["hi"]) for m in metrics.values()]
+            lines.append(f"| {method} | {mode} | {sides.count(1)} | {sides.count(0)} | {sides.count(-1)} | "
+                         f"{_finding(sides)} |")
+    lines += ["", "| model | recall at precision 0.7 | recall - the variant's [95%] | the variant beats it |",
+              "|---|---:|---|---|"]
+    for method, recall in summary["recall"].items():
+        if method != variant:
+            lo, hi = summary["recall_bootstrap"]["methods"][method]["difference"]
+            lines.append(f"| {method} | {recall:.4f} | [{lo:+.4f}, {hi:+.4f}] | {_finding([-_side(lo, hi)])} |")
+    lines.append(f"| {variant} | {summary['recall'][variant]:.4f} | | |")
+    return "\n".join(lines) + "\n"
+
+
 def convergence_table(study: Dict) -> str:
     """``uno reproduce``'s ``study.json``: each world model's steps, held-out objective at the last step and at
     half of it, the change over that doubling and whether it is under the tolerance."""
@@ -207,6 +237,7 @@ GENERATORS: Dict[str, Callable[[Dict], str]] = {
     "recall-table": recall_table, "bev-tables": bev_tables, "demo-tables": demo_tables,
     "convergence-table": convergence_table, "stages-table": stages_table,
     "pointcloud-findings": pointcloud_findings, "recall-findings": recall_findings, "bev-findings": bev_findings,
+    "reason-findings": reason_findings,
 }
 
 

@@ -91,7 +91,7 @@ def test_a_study_of_another_preset_or_code_is_refused(tmp_path, monkeypatch):
     reproduce.open_study("cpu", out, work, "cpu", None)
     with pytest.raises(ValueError, match=r"preset 'cpu'.*--out/--work"):
         reproduce.open_study("medium", out, work, "cpu", None)
-    monkeypatch.setattr(reproduce, "code_digest", lambda: "0123456789abcdef")
+    monkeypatch.setattr(reproduce, "code_digest", lambda study: "0123456789abcdef")
     with pytest.raises(ValueError, match=r"made by code .* this is preset 'cpu' with code 0123456789abcdef"):
         reproduce.open_study("cpu", out, tmp_path / "other_work", "cpu", None)
     (tmp_path / "bad").mkdir()

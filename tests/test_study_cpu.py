@@ -1,5 +1,6 @@
-"""The committed CPU study (docs/results/synthetic_cpu): every file study.json names is there with its sha256, and
-the committed world models and renderers, loaded afresh, score one held-out window as the study's table says."""
+"""The committed CPU study (docs/results/synthetic_cpu): every file study.json names is there with its sha256, the
+committed world models and renderers, loaded afresh, score one held-out window as the study's table says, and the
+committed BEV models score their held-out windows as their evaluations say."""
 
 import hashlib
 import json
@@ -7,11 +8,14 @@ import shutil
 from pathlib import Path
 
 import pytest
+import torch
 
 from uno.eval.recall import RecallConfig
 from uno.jobs.benchmark import run_benchmark
+from uno.jobs.eval_bev import run_eval_bev
 from uno.jobs.recall import run_recall
 from uno.jobs.reproduce import STUDIES
+from uno.loading.models import load_bev_model
 
 STUDY = Path(__file__).resolve().parents[1] / "docs" / "results" / "synthetic_cpu"
 RECORD = json.loads((STUDY / "study.json").read_text())
@@ -59,3 +63,35 @@ def test_the_committed_4docc_model_rescores_its_recall(tmp_path):
     # Recall at precision 0.7 is one model's own scores against the labels: scoring it alone changes nothing.
     assert again["methods"]["4D-Occ"]["recall"] == pytest.approx(committed["methods"]["4D-Occ"]["recall"],
                                                                  rel=RELATIVE)
+
+
+# The BEV runs were evaluated on their float32 best-validation weights; the committed ones are those in bfloat16
+# (relative rounding 2^-9), which moved mAP and Soft-IoU by ~2.5e-4 (0.025 points) on the runs checked here.
+BEV_ABSOLUTE = 2e-3
+
+
+@pytest.mark.parametrize("run", ["uno/10", "uno_frozen/10", "mp3/all"])  # fine-tuned, frozen on its base, scratch
+def test_committed_bev_models_rescore_their_evaluation(tmp_path, run):
+    committed = json.loads(next((STUDY / "bev" / "runs" / run).glob("bev_eval_*.json")).read_text())
+    again = run_eval_bev(STUDY / "bev" / "runs" / run / "weights.pt", out_dir=tmp_path, window_stride=5,
+                         pictures=False, progress=False)
+    assert again["windows"] == committed["windows"]
+    assert again["mAP"] == pytest.approx(committed["mAP"], abs=BEV_ABSOLUTE)
+    assert again["soft_iou"] == pytest.approx(committed["soft_iou"], abs=BEV_ABSOLUTE)
+
+
+def test_a_frozen_bev_model_names_a_missing_or_other_world_model_it_builds_on(tmp_path):
+    source = STUDY / "bev" / "runs" / "uno_frozen" / "10" / "weights.pt"
+    base = torch.load(source, weights_only=True)["base"]
+    moved = tmp_path / "bev" / "runs" / "uno_frozen" / "10" / "weights.pt"
+    moved.parent.mkdir(parents=True)
+    shutil.copy2(source, moved)
+    with pytest.raises(FileNotFoundError, match=r"builds on the world model .*uno.safetensors, which does not exist"):
+        load_bev_model(moved)
+    other = moved.parent / base["file"]
+    other.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copy2(STUDY / "weights" / "fsr.safetensors", other)
+    with pytest.raises(ValueError, match=r"sha256 differs .* not the world model it was fine-tuned from"):
+        load_bev_model(moved)
+    shutil.copy2(STUDY / "weights" / "uno.safetensors", other)
+    assert load_bev_model(moved)[2] == ("vehicle",)  # the world model it was fine-tuned from: it loads

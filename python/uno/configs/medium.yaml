@@ -35,3 +35,5 @@ run:
   checkpoint_every: 250
   log_every: 25
   precision: auto
+  validation_windows: 8  # the held-out objective at every checkpoint (uno reproduce --preset medium)
+  validation_logs: 2

@@ -17,17 +17,20 @@ there; a fresh clone of the repository therefore goes on from the committed weig
 on from its last checkpoint. ``--minutes`` pauses cleanly once that many minutes have passed (at the next
 checkpoint of the stage running); run again to go on.
 
-A study folder made by other code (``code_digest``: the package's sources) or for another preset is refused
-with one error; so is a stage whose inputs are missing or corrupt, naming the file and the stage that makes it.
+A study folder made by other code (``code_digest``: the package's sources and the study's configs) or for another
+preset is refused with one error; so is a stage whose inputs are missing or corrupt, naming the file and the stage
+that makes it.
 """
 
 import dataclasses
 import hashlib
 import json
+import os
 import platform
 import shutil
 import subprocess
 import time
+import zipfile
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Dict, List, Optional
@@ -36,6 +39,7 @@ import torch
 from tqdm import tqdm
 
 import uno_ext
+from uno.eval.forecast import paired_bootstrap
 from uno.eval.recall import RecallConfig
 from uno.eval.visibility import EvalGrid
 from uno.jobs.benchmark import file_digest, run_benchmark
@@ -45,11 +49,12 @@ from uno.jobs.common import HELD_OUT_SEED_OFFSET, LOSS_MODE, held_out_data
 from uno.jobs.recall import run_recall
 from uno.jobs.study_curves import plot_curve, score_snapshots
 from uno.jobs.weights import export_weights, write_slim
-from uno.loading.build import build_dataset
-from uno.loading.checkpoint import load_checkpoint
+from uno.loading.build import build_dataset, model_config
+from uno.loading.checkpoint import load_checkpoint, save_checkpoint
 from uno.loading.config import load_config
 from uno.loading.device import usable_cores
 from uno.loading.finetune_config import load_finetune_config
+from uno.loading.models import frozen_base_weights
 from uno.train.bev.loop import VAL_SEED_OFFSET as BEV_VALIDATION_SEED_OFFSET
 from uno.train.build import build_trainer
 from uno.train.held_out import VALIDATION_SEED_OFFSET, change_over_last_doubling, converged
@@ -74,11 +79,12 @@ class Study:
 STUDIES = {
     "cpu": Study("cpu", "4docc_cpu", "cpu", "cpu", recall_grid=EvalGrid(extent=32.0, voxel=0.25), curve_windows=4,
                  # measured on a 2-core AMD EPYC (docs/results/synthetic_cpu/study.json); bev: not yet
-                 minutes={"data": 2, "pretrain": 15, "renderers": 4, "pointcloud": 23, "recall": 1, "bev": 10,
-                          "report": 1}),
+                 minutes={"data": 2, "pretrain": 15, "renderers": 4, "pointcloud": 23, "recall": 1, "reason": 22,
+                          "bev": 10, "report": 1}),
     "medium": Study("medium", "4docc_medium", "medium", "medium", recall_grid=EvalGrid(extent=80.0), curve_windows=2,
-                    minutes={"data": 3, "pretrain": 8, "renderers": 5, "pointcloud": 8, "recall": 4, "bev": 6,
-                             "report": 1}),
+                    # data and pretrain measured on one H100 (data 43 s, a world model 137-144 s); the rest estimates
+                    minutes={"data": 1, "pretrain": 3, "renderers": 5, "pointcloud": 8, "recall": 4, "reason": 8,
+                             "bev": 6, "report": 1}),
 }
 WORLD_MODELS = {**PRETRAIN, "4docc": "4D-Occ"}
 TOLERANCE = 0.03  # converged: the held-out objective changes by less than this over the last doubling of steps
@@ -108,16 +114,20 @@ PACKAGE = Path(__file__).resolve().parents[1]  # the uno package
 CODE_EXCLUDED = ("checkpoints", "viz", "cli.py", "jobs/reproduce.py", "jobs/study_curves.py")
 
 
-def code_digest() -> str:
-    """sha256 over the sources that train and score (the ``uno`` and ``uno_ext`` packages' .py and .yaml files,
-    less the shipped weights, the pictures, the CLI and this orchestration): what a study folder was made by."""
+def code_digest(study: Study) -> str:
+    """sha256 over what a study folder is made by: the sources that train and score (the ``uno`` and ``uno_ext``
+    packages' .py files, less the shipped weights, the pictures, the CLI and this orchestration) and the study's
+    three configs as read (other presets' configs do not count)."""
     digest = hashlib.sha256()
     for package in (PACKAGE, Path(uno_ext.__file__).parent):
-        for path in sorted(p for p in package.rglob("*") if p.suffix in (".py", ".yaml")):
+        for path in sorted(package.rglob("*.py")):
             rel = path.relative_to(package).as_posix()
             if package.name == "uno" and any(rel == e or rel.startswith(e + "/") for e in CODE_EXCLUDED):
                 continue
             digest.update(rel.encode() + b"\0" + path.read_bytes() + b"\0")
+    configs = {"world": load_config(study.world).to_dict(), "occ4d": load_config(study.occ4d).to_dict(),
+               "bev": load_finetune_config(study.bev).to_dict()}
+    digest.update(json.dumps(configs, sort_keys=True).encode())
     return digest.hexdigest()[:16]
 
 
@@ -151,7 +161,7 @@ def open_study(preset: str, out: Path, work: Path, device: str, deadline: Option
     """The study's context; ValueError when ``out`` or ``work`` holds a study of another preset or other code."""
     if preset not in STUDIES:
         raise ValueError(f"argument 'preset' must be one of {sorted(STUDIES)}, got {preset!r}")
-    identity = {"preset": preset, "code_digest": code_digest()}
+    identity = {"preset": preset, "code_digest": code_digest(STUDIES[preset])}
     records = {}
     for folder in (out, work):
         path = folder / "study.json"
@@ -275,17 +285,44 @@ class StudyValidator:
         self.inner.load_state_dict(state)
 
 
-def slim(checkpoint: Path, out: Path) -> None:
-    """``out``: the bf16 model weights, config and step of a training checkpoint (world model or BEV run)."""
+def slim(checkpoint: Path, out: Path, base: Optional[Path] = None) -> None:
+    """``out``: the bf16 weights a training checkpoint (world model or BEV run) is evaluated with (a BEV run's best
+    validation step), its config and step, the zip's entries deflated. With ``base`` (the world model weights file
+    a frozen-encoder BEV run started from) only the tensors that differ from ``base``'s, and the base's file
+    (relative to ``out``'s folder) and sha256: ``uno.loading.models.load_bev_model`` reads the two together."""
     state = load_checkpoint(checkpoint)
-    write_slim(out, state["model"], state["step"], state["config"], bf16=True)
+    best = (state.get("validator") or {}).get("best_model")
+    model = {k: v.to(torch.bfloat16) if v.is_floating_point() else v
+             for k, v in (best if best is not None else state["model"]).items()}
+    if base is None:
+        write_slim(out, model, state["step"], state["config"], bf16=True)
+    else:
+        shared = frozen_base_weights(base)
+        model = {k: v for k, v in model.items() if k not in shared or not torch.equal(v, shared[k].to(v.dtype))}
+        save_checkpoint(out, {"model": model, "optimizer": {}, "scheduler": {}, "step": state["step"], "sampler": {},
+                              "rng": {}, "config": state["config"],
+                              "base": {"file": os.path.relpath(base, out.parent), "sha256": sha256(base)}})
+    deflated = out.with_name(out.name + ".deflating")
+    with zipfile.ZipFile(out) as source, zipfile.ZipFile(deflated, "w", zipfile.ZIP_DEFLATED, compresslevel=9) as z:
+        for info in source.infolist():
+            z.writestr(zipfile.ZipInfo(info.filename, info.date_time), source.read(info.filename),
+                       compress_type=zipfile.ZIP_DEFLATED)
+    deflated.replace(out)
 
 
 def stage_pretrain(ctx: Context, method: str) -> None:
     """Trains world model ``method`` (resumable), exports its bf16 weights into the study folder and draws its
     learning curve (held-out objective and a forecasting metric of each snapshot against steps)."""
     started = time.time()
-    cfg = world_config(ctx, method)
+    entry = _train_world(ctx, f"pretrain-{method}", method, world_config(ctx, method), weights_path(ctx, method),
+                         WORLD_MODELS[method], started)
+    if entry is not None:
+        _finish(ctx, f"pretrain-{method}", started, entry.pop("files"), **entry)
+
+
+def _train_world(ctx: Context, stage: str, method: str, cfg, out: Path, label: str, started: float):
+    """Trains ``cfg`` (resumable) into ``out`` (bf16) with its curve in ``curves/``; returns the stage's record
+    entry ({"files", steps, history, convergence, curve, config}), or None when paused by the deadline."""
     if cfg.run.validation_windows <= 0:
         raise ValueError(f"config {ctx.study.world}: run.validation_windows must be > 0 (the held-out objective)")
     trainer = build_trainer(cfg, resume=True)
@@ -294,11 +331,10 @@ def stage_pretrain(ctx: Context, method: str) -> None:
     if trainer.step < cfg.optim.total_steps:
         trainer.fit()
     if trainer.step < cfg.optim.total_steps:
-        _add_wall(ctx, f"pretrain-{method}", started)
+        _add_wall(ctx, stage, started)
         print(f"paused at step {trainer.step} of {cfg.optim.total_steps} (--minutes); run again to go on")
-        return
+        return None
     history = trainer.validator.inner.history
-    out = weights_path(ctx, method)
     out.parent.mkdir(parents=True, exist_ok=True)
     notes = {"study": f"uno reproduce --preset {ctx.preset}", "commit": git_commit(), "machine": machine()}
     if method == "4docc":
@@ -308,13 +344,13 @@ def stage_pretrain(ctx: Context, method: str) -> None:
     files = [out] + ([out.with_suffix(".txt")] if out.with_suffix(".txt").exists() else [])
     metric = score_snapshots(method, sorted((folder / "snapshots").glob("step_*.pt")), ctx.study.curve_windows,
                              ctx.device)
-    curve = ctx.out / "curves" / f"{method}.png"
+    curve = ctx.out / "curves" / f"{out.stem}.png"
     curve.parent.mkdir(parents=True, exist_ok=True)
-    plot_curve(curve, WORLD_MODELS[method], history, metric, TOLERANCE)
-    change = change_over_last_doubling(history)
-    _finish(ctx, f"pretrain-{method}", started, files + [curve], steps=trainer.step, history=history,
-            change_over_last_doubling=change, converged=converged(history, TOLERANCE), tolerance=TOLERANCE,
-            curve_metric=metric, config=cfg.to_dict())
+    plot_curve(curve, label, history, metric, TOLERANCE)
+    return {"files": files + [curve], "steps": trainer.step, "history": history,
+            "change_over_last_doubling": change_over_last_doubling(history),
+            "converged": converged(history, TOLERANCE), "tolerance": TOLERANCE, "curve_metric": metric,
+            "config": cfg.to_dict()}
 
 
 def _benchmark(ctx: Context, only: Optional[str]) -> Dict:
@@ -375,6 +411,64 @@ def stage_recall(ctx: Context) -> None:
     _finish(ctx, "recall", started, files)
 
 
+# The paper's delta (0.1 m) in voxels of its grid (0.15625 m): the occupied buffer behind each return spans 0.64
+# of a BEV cell there, 0.13 of one at the cpu preset's 0.75 m.
+PAPER_DELTA_PER_VOXEL = 0.1 / 0.15625
+REASON_LABEL = "UnO, delta at the paper's delta/voxel"
+
+
+def stage_reason_delta(ctx: Context) -> None:
+    """Tests one reason the ray objectives could beat UnO at this scale: UnO retrained with delta scaled to the
+    paper's delta/voxel ratio (everything else the same), its learned renderer, then scored on the same held-out
+    windows and paired with the committed UnO, Free-Space-Rendering and Depth-Rendering (Tables 1/3) and with every
+    committed world model in recall at precision 0.7 (Fig. 4)."""
+    started = time.time()
+    committed = json.loads((ctx.out / "pointcloud" / "results.json").read_text())
+    base = world_config(ctx, "uno")
+    delta = round(PAPER_DELTA_PER_VOXEL * model_config(base.model).voxel_size, 3)
+    work = ctx.work / "reason" / "delta"
+    cfg = world_config(ctx, "uno", [f"loss.delta={delta}", f"run.out_dir={work / 'pretrain'}"])
+    weights = ctx.out / "weights" / "uno_delta.safetensors"
+    entry = _train_world(ctx, "reason-delta", "uno", cfg, weights, f"UnO, delta {delta:g} m", started)
+    if entry is None:
+        return
+    if (ctx.work / "pointcloud" / "oracle").exists() and not (work / "pointcloud" / "oracle").exists():
+        shutil.copytree(ctx.work / "pointcloud" / "oracle", work / "pointcloud" / "oracle")  # the same split's floor
+    variant = run_benchmark(weights, work / "pointcloud", renderer=ctx.study.renderer,
+                            renderer_steps=ctx.study.renderer_steps, windows=ctx.study.windows,
+                            renderer_minutes=None if ctx.deadline is None else max(1.0, (ctx.deadline - time.time())
+                                                                                    / 60))
+    scored = json.loads((work / "pointcloud" / "results.json").read_text())
+    if scored["windows"] != committed["windows"]:
+        raise RuntimeError(f"the variant was scored on windows {scored['windows']}, the committed tables on "
+                           f"{committed['windows']}: the split differs")
+    rows = {mode: {REASON_LABEL: scored["protocols"][mode]["methods"]["UnO"],
+                   **{m: committed["protocols"][mode]["methods"][m] for m in
+                      ("UnO", "Free-Space-Rendering", "Depth-Rendering")}} for mode in variant}
+    recall = run_recall({REASON_LABEL: str(weights), **{label: str(weights_path(ctx, key))
+                                                        for key, label in WORLD_MODELS.items()}},
+                        work / "recall", RecallConfig(grid=ctx.study.recall_grid), windows=ctx.study.windows,
+                        device=ctx.device)
+    folder = ctx.out / "reasons" / "delta"
+    folder.mkdir(parents=True, exist_ok=True)
+    for path in [work / "pointcloud" / "results.json", *(work / "pointcloud").glob("renderer_*"),
+                 work / "recall" / "recall.json"]:
+        shutil.copy2(path, folder / path.name)
+        entry["files"].append(folder / path.name)
+    record = {"reason": "delta is 0.1 m (the paper's value) but a far smaller part of a voxel than in the paper",
+              "change": f"loss.delta={delta} (paper delta/voxel {PAPER_DELTA_PER_VOXEL:.2f} x voxel "
+                        f"{model_config(base.model).voxel_size:g} m), everything else as UnO's",
+              "variant": REASON_LABEL, "split": committed["split"], "windows": committed["windows"],
+              "averages": {mode: {m: r["average"] for m, r in methods.items()} for mode, methods in rows.items()},
+              "bootstrap": paired_bootstrap(rows, reference=REASON_LABEL),
+              "recall": {name: recall["methods"][name]["recall"] for name in recall["methods"]},
+              "recall_bootstrap": recall["bootstrap"]}
+    path = folder / "summary.json"
+    path.write_text(json.dumps(record, indent=2))
+    entry["files"].append(path)
+    _finish(ctx, "reason-delta", started, entry.pop("files"), **entry)
+
+
 def _bev_work(ctx: Context) -> Path:
     """The BEV runs' folder, its ``pretrain/<method>/checkpoint.safetensors`` the committed world models."""
     work = ctx.work / "bev"
@@ -402,7 +496,7 @@ def stage_bev(ctx: Context, method: str) -> None:
         _add_wall(ctx, f"bev-{method}", started)
         return
     files = []
-    for run in runs:
+    for run, pretrained, _, frozen, _ in jobs:
         summary = json.loads((run / "finetune.json").read_text())
         if not summary["early_stopped"]:
             raise RuntimeError(f"{run} ended at its step cap ({summary['last_step']}), not by early stopping: raise "
@@ -412,7 +506,8 @@ def stage_bev(ctx: Context, method: str) -> None:
         for path in [run / "finetune.json", *run.glob("bev_eval_*.json")]:
             shutil.copy2(path, target / path.name)
             files.append(target / path.name)
-        slim(run / "checkpoint.pt", target / "weights.pt")
+        base = weights_path(ctx, pretrained.parent.name) if frozen else None  # the committed world model
+        slim(run / "checkpoint.pt", target / "weights.pt", base)
         files.append(target / "weights.pt")
     _finish(ctx, f"bev-{method}", started, files)
 
@@ -428,7 +523,7 @@ def stage_report(ctx: Context) -> None:
 STAGES: List[tuple] = ([("data", stage_data, "data")]
                        + [(f"pretrain-{m}", lambda c, m=m: stage_pretrain(c, m), "pretrain") for m in WORLD_MODELS]
                        + [("renderers", stage_renderers, "renderers"), ("pointcloud", stage_pointcloud, "pointcloud"),
-                          ("recall", stage_recall, "recall")]
+                          ("recall", stage_recall, "recall"), ("reason-delta", stage_reason_delta, "reason")]
                        + [(f"bev-{m}", lambda c, m=m: stage_bev(c, m), "bev") for m in (*FINETUNE, "ablation")]
                        + [("report", stage_report, "report")])
 STAGE_NAMES = [name for name, _, _ in STAGES]
@@ -439,10 +534,11 @@ def inputs(ctx: Context, stage: str) -> List[tuple]:
     world = [(weights_path(ctx, key), f"pretrain-{key}") for key in WORLD_MODELS]
     if stage in ("renderers", "pointcloud") or stage.startswith("bev-"):
         world = world[:len(PRETRAIN)]
-    elif stage != "recall":
+    elif stage not in ("recall", "reason-delta"):
         world = []
     renderers = [(p, "renderers") for p in sorted((ctx.out / "pointcloud").glob("renderer_*.pt"))]
-    return world + (renderers if stage == "pointcloud" else [])
+    tables = [(ctx.out / "pointcloud" / "results.json", "pointcloud")] if stage == "reason-delta" else []
+    return world + (renderers if stage == "pointcloud" else []) + tables
 
 
 def _check_inputs(ctx: Context, stage: str) -> None:

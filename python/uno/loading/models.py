@@ -7,6 +7,7 @@
 """
 
 import dataclasses
+import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -112,12 +113,28 @@ def _weights_config(header: Dict) -> TrainConfig:
     return TrainConfig(model=model, data=DataSection(options={"preset": world, "window": dict(header["window"])}))
 
 
+def frozen_base_weights(path: Union[str, Path]) -> Dict[str, torch.Tensor]:
+    """The world model weights file ``path`` under the names of a BEV model of head ``bev`` built on it."""
+    return {f"uno.{k}": v for k, v in load_world_model(path).model.state_dict().items()}
+
+
 def load_bev_model(checkpoint: Union[str, Path], device: Union[str, torch.device] = "cpu"):
     """(model with the best validation weights, in eval mode, ``FinetuneConfig``, class names) of a BEV
-    checkpoint (``uno finetune``)."""
+    checkpoint (``uno finetune``). A checkpoint with a ``base`` ({"file": path relative to its folder, "sha256"})
+    holds only the tensors that differ from that world model's (a frozen-encoder run); the rest come from it."""
     state = load_checkpoint(checkpoint)
     cfg: FinetuneConfig = config_from_checkpoint(state, str(checkpoint))
     model = build_bev_model(cfg, len(cfg.bev.classes))
     best = (state.get("validator") or {}).get("best_model")
-    model.load_state_dict(best if best is not None else state["model"])
+    weights = best if best is not None else state["model"]
+    if state.get("base"):
+        path = Path(checkpoint).parent / state["base"]["file"]
+        if not path.exists():
+            raise FileNotFoundError(f"checkpoint '{checkpoint}' builds on the world model {path}, which does not "
+                                    f"exist")
+        if hashlib.sha256(path.read_bytes()).hexdigest() != state["base"]["sha256"]:
+            raise ValueError(f"checkpoint '{checkpoint}' builds on {path}, whose sha256 differs from the one it "
+                             f"records: not the world model it was fine-tuned from")
+        weights = {**frozen_base_weights(path), **weights}
+    model.load_state_dict(weights)
     return model.to(device).eval(), cfg, tuple(cfg.bev.classes)
