@@ -129,7 +129,13 @@ def check(levels, variants):
         grad = torch.randn(value.shape[0], q, value.shape[3], device=value.device).to(value.dtype)
         ours = output_and_grads(uno_ext.deformable_gather, value, loc, weight, grad)
         expected = output_and_grads(uno_ext.reference.deformable_gather, value, loc, weight, grad)
-        assert_all_close(ours, expected, value.dtype)
+        # A location gradient sums C products (value differences x upstream gradient); ours and the reference
+        # add them in other orders, so in float32 their rounding grows with C (1.3e-5 seen at C = 128).
+        loc_tol = dict(TOLERANCE[value.dtype])
+        loc_tol["atol"] *= max(1.0, value.shape[-1] / 16) if value.dtype == torch.float32 else 1.0
+        assert_all_close(ours[:2], expected[:2], value.dtype)
+        torch.testing.assert_close(ours[2].double(), expected[2].double(), **loc_tol)
+        assert_all_close(ours[3:], expected[3:], value.dtype)
         as64 = [None if t is None else t.double() for t in (value, loc, weight, grad)]
         ours64 = output_and_grads(uno_ext.deformable_gather, *as64)
         tol = dict(TOLERANCE[value.dtype])

@@ -78,13 +78,14 @@ class Study:
 
 STUDIES = {
     "cpu": Study("cpu", "4docc_cpu", "cpu", "cpu", recall_grid=EvalGrid(extent=32.0, voxel=0.25), curve_windows=4,
-                 # measured on a 2-core AMD EPYC (docs/results/synthetic_cpu/study.json); bev: not yet
-                 minutes={"data": 2, "pretrain": 15, "renderers": 4, "pointcloud": 23, "recall": 1, "reason": 22,
-                          "bev": 10, "report": 1}),
+                 # measured on a 2-core AMD EPYC (docs/results/synthetic_cpu/study.json; bev: the mean of the five,
+                 # 3 to 14 min); reason-schedule: an estimate (twice UnO's steps)
+                 minutes={"data": 2, "pretrain": 15, "renderers": 4, "pointcloud": 23, "recall": 1,
+                          "reason-delta": 22, "reason-schedule": 33, "bev": 6, "report": 1}),
     "medium": Study("medium", "4docc_medium", "medium", "medium", recall_grid=EvalGrid(extent=80.0), curve_windows=2,
                     # data and pretrain measured on one H100 (data 43 s, a world model 137-144 s); the rest estimates
-                    minutes={"data": 1, "pretrain": 3, "renderers": 5, "pointcloud": 8, "recall": 4, "reason": 8,
-                             "bev": 6, "report": 1}),
+                    minutes={"data": 1, "pretrain": 3, "renderers": 5, "pointcloud": 8, "recall": 4,
+                             "reason-delta": 8, "reason-schedule": 11, "bev": 6, "report": 1}),
 }
 WORLD_MODELS = {**PRETRAIN, "4docc": "4D-Occ"}
 TOLERANCE = 0.03  # converged: the held-out objective changes by less than this over the last doubling of steps
@@ -414,22 +415,42 @@ def stage_recall(ctx: Context) -> None:
 # The paper's delta (0.1 m) in voxels of its grid (0.15625 m): the occupied buffer behind each return spans 0.64
 # of a BEV cell there, 0.13 of one at the cpu preset's 0.75 m.
 PAPER_DELTA_PER_VOXEL = 0.1 / 0.15625
-REASON_LABEL = "UnO, delta at the paper's delta/voxel"
 
 
-def stage_reason_delta(ctx: Context) -> None:
-    """Tests one reason the ray objectives could beat UnO at this scale: UnO retrained with delta scaled to the
-    paper's delta/voxel ratio (everything else the same), its learned renderer, then scored on the same held-out
-    windows and paired with the committed UnO, Free-Space-Rendering and Depth-Rendering (Tables 1/3) and with every
-    committed world model in recall at precision 0.7 (Fig. 4)."""
+def _delta_variant(cfg) -> tuple:
+    delta = round(PAPER_DELTA_PER_VOXEL * model_config(cfg.model).voxel_size, 3)
+    return ([f"loss.delta={delta}"], f"loss.delta={delta} (paper delta/voxel {PAPER_DELTA_PER_VOXEL:.2f} x voxel "
+                                     f"{model_config(cfg.model).voxel_size:g} m), everything else as UnO's")
+
+
+def _schedule_variant(cfg) -> tuple:
+    steps, warmup = 2 * cfg.optim.total_steps, 2 * cfg.optim.warmup_steps
+    return ([f"optim.total_steps={steps}", f"optim.warmup_steps={warmup}"],
+            f"optim.total_steps={steps}, optim.warmup_steps={warmup} (twice UnO's schedule), everything else as UnO's")
+
+
+# name: (variant label, the reason it tests, its config changes from UnO's config)
+REASONS = {
+    "delta": ("UnO, delta at the paper's delta/voxel",
+              "delta is 0.1 m (the paper's value) but a far smaller part of a voxel than in the paper", _delta_variant),
+    "schedule": ("UnO, twice the steps", "the training budget: every world model is still improving",
+                 _schedule_variant),
+}
+
+
+def stage_reason(ctx: Context, name: str) -> None:
+    """Tests one reason (``REASONS``) why a finding does not hold at this scale: UnO retrained with one change
+    (everything else the same), its learned renderer, then scored on the same held-out windows and paired with the
+    committed UnO, Free-Space-Rendering and Depth-Rendering (Tables 1/3) and with every committed world model in
+    recall at precision 0.7 (Fig. 4)."""
     started = time.time()
+    label, reason, variant_of = REASONS[name]
     committed = json.loads((ctx.out / "pointcloud" / "results.json").read_text())
-    base = world_config(ctx, "uno")
-    delta = round(PAPER_DELTA_PER_VOXEL * model_config(base.model).voxel_size, 3)
-    work = ctx.work / "reason" / "delta"
-    cfg = world_config(ctx, "uno", [f"loss.delta={delta}", f"run.out_dir={work / 'pretrain'}"])
-    weights = ctx.out / "weights" / "uno_delta.safetensors"
-    entry = _train_world(ctx, "reason-delta", "uno", cfg, weights, f"UnO, delta {delta:g} m", started)
+    overrides, change = variant_of(world_config(ctx, "uno"))
+    work = ctx.work / "reason" / name
+    cfg = world_config(ctx, "uno", [*overrides, f"run.out_dir={work / 'pretrain'}"])
+    weights = ctx.out / "weights" / f"uno_{name}.safetensors"
+    entry = _train_world(ctx, f"reason-{name}", "uno", cfg, weights, label, started)
     if entry is None:
         return
     if (ctx.work / "pointcloud" / "oracle").exists() and not (work / "pointcloud" / "oracle").exists():
@@ -442,31 +463,29 @@ def stage_reason_delta(ctx: Context) -> None:
     if scored["windows"] != committed["windows"]:
         raise RuntimeError(f"the variant was scored on windows {scored['windows']}, the committed tables on "
                            f"{committed['windows']}: the split differs")
-    rows = {mode: {REASON_LABEL: scored["protocols"][mode]["methods"]["UnO"],
+    rows = {mode: {label: scored["protocols"][mode]["methods"]["UnO"],
                    **{m: committed["protocols"][mode]["methods"][m] for m in
                       ("UnO", "Free-Space-Rendering", "Depth-Rendering")}} for mode in variant}
-    recall = run_recall({REASON_LABEL: str(weights), **{label: str(weights_path(ctx, key))
-                                                        for key, label in WORLD_MODELS.items()}},
+    recall = run_recall({label: str(weights), **{model: str(weights_path(ctx, key))
+                                                 for key, model in WORLD_MODELS.items()}},
                         work / "recall", RecallConfig(grid=ctx.study.recall_grid), windows=ctx.study.windows,
                         device=ctx.device)
-    folder = ctx.out / "reasons" / "delta"
+    folder = ctx.out / "reasons" / name
     folder.mkdir(parents=True, exist_ok=True)
     for path in [work / "pointcloud" / "results.json", *(work / "pointcloud").glob("renderer_*"),
                  work / "recall" / "recall.json"]:
         shutil.copy2(path, folder / path.name)
         entry["files"].append(folder / path.name)
-    record = {"reason": "delta is 0.1 m (the paper's value) but a far smaller part of a voxel than in the paper",
-              "change": f"loss.delta={delta} (paper delta/voxel {PAPER_DELTA_PER_VOXEL:.2f} x voxel "
-                        f"{model_config(base.model).voxel_size:g} m), everything else as UnO's",
-              "variant": REASON_LABEL, "split": committed["split"], "windows": committed["windows"],
+    record = {"reason": reason, "change": change, "variant": label, "split": committed["split"],
+              "windows": committed["windows"],
               "averages": {mode: {m: r["average"] for m, r in methods.items()} for mode, methods in rows.items()},
-              "bootstrap": paired_bootstrap(rows, reference=REASON_LABEL),
-              "recall": {name: recall["methods"][name]["recall"] for name in recall["methods"]},
+              "bootstrap": paired_bootstrap(rows, reference=label),
+              "recall": {model: recall["methods"][model]["recall"] for model in recall["methods"]},
               "recall_bootstrap": recall["bootstrap"]}
     path = folder / "summary.json"
     path.write_text(json.dumps(record, indent=2))
     entry["files"].append(path)
-    _finish(ctx, "reason-delta", started, entry.pop("files"), **entry)
+    _finish(ctx, f"reason-{name}", started, entry.pop("files"), **entry)
 
 
 def _bev_work(ctx: Context) -> Path:
@@ -523,7 +542,8 @@ def stage_report(ctx: Context) -> None:
 STAGES: List[tuple] = ([("data", stage_data, "data")]
                        + [(f"pretrain-{m}", lambda c, m=m: stage_pretrain(c, m), "pretrain") for m in WORLD_MODELS]
                        + [("renderers", stage_renderers, "renderers"), ("pointcloud", stage_pointcloud, "pointcloud"),
-                          ("recall", stage_recall, "recall"), ("reason-delta", stage_reason_delta, "reason")]
+                          ("recall", stage_recall, "recall")]
+                       + [(f"reason-{n}", lambda c, n=n: stage_reason(c, n), f"reason-{n}") for n in REASONS]
                        + [(f"bev-{m}", lambda c, m=m: stage_bev(c, m), "bev") for m in (*FINETUNE, "ablation")]
                        + [("report", stage_report, "report")])
 STAGE_NAMES = [name for name, _, _ in STAGES]
@@ -534,10 +554,10 @@ def inputs(ctx: Context, stage: str) -> List[tuple]:
     world = [(weights_path(ctx, key), f"pretrain-{key}") for key in WORLD_MODELS]
     if stage in ("renderers", "pointcloud") or stage.startswith("bev-"):
         world = world[:len(PRETRAIN)]
-    elif stage not in ("recall", "reason-delta"):
+    elif stage != "recall" and not stage.startswith("reason-"):
         world = []
     renderers = [(p, "renderers") for p in sorted((ctx.out / "pointcloud").glob("renderer_*.pt"))]
-    tables = [(ctx.out / "pointcloud" / "results.json", "pointcloud")] if stage == "reason-delta" else []
+    tables = [(ctx.out / "pointcloud" / "results.json", "pointcloud")] if stage.startswith("reason-") else []
     return world + (renderers if stage == "pointcloud" else []) + tables
 
 
