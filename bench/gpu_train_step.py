@@ -18,9 +18,11 @@ one is host work, and on a GPU most are a kernel launch); (3) one step under tor
 ``--kernels`` kernels by self CUDA time and the GPU-busy fraction (union of the kernel and copy
 intervals / the step's span in the trace; on the CPU the top ops by self CPU time).
 ``--compile`` runs encode and decode through ``torch.compile`` (each on its own, so that the
-phases stay apart; the first steps compile).
+phases stay apart; the first steps compile). ``--graph`` (CUDA) then times the network step (encode, decode,
+loss, backward, clipping, AdamW; not the pseudo-labels or the schedule) captured as one CUDA graph and replayed
+on the same window and pseudo-labels: what the step costs with no host work at all, the ceiling of capturing it.
 
-    python bench/gpu_train_step.py [--steps 5] [--compile] [--preset small --device cpu --n-pos 2000]
+    python bench/gpu_train_step.py [--steps 5] [--compile] [--graph] [--preset small --device cpu --n-pos 2000]
 """
 
 import argparse
@@ -33,6 +35,7 @@ from torch.autograd import DeviceType
 from torch.profiler import ProfilerActivity, profile
 from torch.utils._python_dispatch import TorchDispatchMode
 
+import uno_ext
 from uno.data import SyntheticConfig, SyntheticDataset, collate_windows, pseudo_labels
 from uno.data.rays import clip_rays_to_roi
 from uno.model import parameter_counts
@@ -56,6 +59,7 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--n-pos", type=int, default=None, help="default: the config's loss.n_pos")
     p.add_argument("--n-neg", type=int, default=None, help="default: the config's loss.n_neg")
     p.add_argument("--compile", action="store_true", help="torch.compile encode and decode")
+    p.add_argument("--graph", action="store_true", help="also time the network step as one CUDA graph (CUDA)")
     p.add_argument("--kernels", type=int, default=15, help="rows of the kernel table")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (CPU)")
     args = p.parse_args()
@@ -147,6 +151,46 @@ def kernel_table(prof, rows: int) -> str:
     return "\n".join(lines)
 
 
+def graph_step_ms(model, opt, batch, queries, labels, bf16: bool, grad_clip: float, replays: int = 50) -> float:
+    """Median ms of one replay of the network step (forward, BCE, backward, clipping, AdamW) captured as one CUDA
+    graph on fixed inputs, after three eager warm-up steps on a side stream (PyTorch's whole-network recipe). The
+    learning rate stays what it was at capture; the value checks are off, as in the trainer."""
+    for group in opt.param_groups:
+        group["capturable"] = True
+
+    def body() -> torch.Tensor:
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=bf16):
+            logits = model(batch["points"], batch["points_batch"], batch["batch_size"], queries)
+        loss = occupancy_bce(logits, labels)
+        loss.backward()
+        if grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+        opt.step()
+        return loss
+
+    with uno_ext.value_checks(False):
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side):
+            for _ in range(3):
+                opt.zero_grad(set_to_none=True)
+                body()
+        torch.cuda.current_stream().wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        opt.zero_grad(set_to_none=True)
+        with torch.cuda.graph(graph):
+            body()
+    times = []
+    for _ in range(replays):
+        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        start.record()
+        graph.replay()
+        end.record()
+        end.synchronize()
+        times.append(start.elapsed_time(end))
+    return statistics.median(times)
+
+
 def main() -> None:
     args = parse_args()
     dev = torch.device(args.device)
@@ -236,6 +280,15 @@ def main() -> None:
     for name, s, n in zip(PHASES, medians, ops):
         print(f"| {name} | {s * 1e3:.2f} | {100 * s / sum(medians):.0f}% | {n} |")
     print(f"| sum | {sum(medians) * 1e3:.2f} | 100% | {total_ops} |")
+
+    if args.graph and cuda:
+        origin, point, pos = clip_rays_to_roi(rays["rays_origin"], rays["rays_point"], rays["rays_pos_mask"], roi)
+        queries, labels = pseudo_labels({**rays, "rays_origin": origin, "rays_point": point, "rays_pos_mask": pos},
+                                        n_pos, n_neg, delta=cfg.loss.delta, seed=0, mode=cfg.loss.mode)
+        eager = sum(medians[1:])
+        replay = graph_step_ms(model, opt, batch, queries, labels, bf16, cfg.optim.grad_clip)
+        print(f"\nThe network step (encode to AdamW, no pseudo-labels): eager {eager * 1e3:.2f} ms (the phases "
+              f"above), one CUDA graph replayed {replay:.2f} ms ({1e3 / replay:.0f} steps/s)\n")
 
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
     with profile(activities=activities) as prof:
