@@ -198,13 +198,16 @@ def reason_findings(summary: Dict) -> str:
 
 
 def convergence_table(study: Dict) -> str:
-    """``uno reproduce``'s ``study.json``: each world model's steps, held-out objective at the last step and at
-    half of it, the change over that doubling and whether it is under the tolerance."""
+    """``uno reproduce``'s ``study.json``: each world model's (and each reason stage's variant's) steps, held-out
+    objective at the last step and at half of it, the change over that doubling and whether it is under the
+    tolerance."""
     lines = ["| world model | steps | held-out objective | at half the steps | change | converged (change < "
              f"{100 * TOLERANCE:g}%) | wall min |",
              "|---|---:|---:|---:|---:|---|---:|"]
-    for name, label in WORLD_MODELS.items():
-        entry = study["stages"].get(f"pretrain-{name}")
+    rows = [(f"pretrain-{name}", label) for name, label in WORLD_MODELS.items()]
+    rows += [(stage, f"UnO of stage {stage}") for stage in study["stages"] if stage.startswith("reason-")]
+    for stage, label in rows:
+        entry = study["stages"].get(stage)
         if not entry or not entry.get("done"):
             lines.append(f"| {label} | not trained | | | | | |")
             continue
