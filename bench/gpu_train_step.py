@@ -60,6 +60,9 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--n-neg", type=int, default=None, help="default: the config's loss.n_neg")
     p.add_argument("--compile", action="store_true", help="torch.compile encode and decode")
     p.add_argument("--graph", action="store_true", help="also time the network step as one CUDA graph (CUDA)")
+    p.add_argument("--backbone-input", choices=("channels-last", "contiguous"), default="channels-last",
+                   help="a lever to measure: the backbone's input as the model gives it (the channels-last view of "
+                        "the point encoder's [B, H, W, F] grid) or copied to contiguous NCHW first")
     p.add_argument("--kernels", type=int, default=15, help="rows of the kernel table")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (CPU)")
     args = p.parse_args()
@@ -211,6 +214,9 @@ def main() -> None:
     torch.manual_seed(cfg.run.seed)
     model = build_model(cfg.model).to(dev).train()
     print("parameters:", parameter_counts(model)["total"])
+    if args.backbone_input == "contiguous":
+        backbone_forward = model.backbone.forward
+        model.backbone.forward = lambda grid: backbone_forward(grid.contiguous())
     opt = make_optimizer(model, cfg.optim)
     sched = make_scheduler(opt, cfg.optim)
     encode, decode = model.encode, model.decode
