@@ -28,22 +28,31 @@ ROOT = Path(__file__).resolve().parents[1]
 BLOCK = re.compile(r"(<!-- report: (?P<name>[\w-]+) (?P<json>\S+) -->\n)(?P<body>.*?)(<!-- /report -->)", re.S)
 
 
+# Tables 1 and 3 side by side: (protocol, metric) per column
+AVERAGE_CELLS = (("4d-occ", "NFCD"), ("4d-occ", "CD"), ("4d-occ", "AbsRel"), ("4d-occ", "L1"), ("evalkit", "AbsRel"),
+                 ("evalkit", "L1"))
+AVERAGE_HEADER = ["| method | NFCD (m^2) | CD (m^2) | AbsRel 4d-occ (%) | L1 4d-occ (m) | AbsRel evalkit (%) | "
+                  "L1 evalkit (m) |", "|---|---:|---:|---:|---:|---:|---:|"]
+
+
+def _averages_rows(averages: Dict[str, Dict[str, Dict]], methods, labels: Dict[str, str]) -> List[str]:
+    """The header and a row per method of ``averages`` ({protocol: {method: average over frames}}), in Tables
+    1/3's units, each method named by ``labels`` where it has a label there."""
+    scale = {key: s for key, _, s in COLUMNS}
+    lines = list(AVERAGE_HEADER)
+    for r in methods:
+        values = [averages[mode][r][key] * scale[key] for mode, key in AVERAGE_CELLS]
+        lines.append(f"| {labels.get(r, r)} | " + " | ".join(f"{v:.3f}" for v in values) + " |")
+    return lines
+
+
 def pointcloud_table(results: Dict) -> str:
     """Tables 1 and 3 side by side: each method's NFCD and CD (4d-occ) and its AbsRel and L1 in both protocols,
     averaged over every frame of the split."""
-    modes = results["protocols"]
-    methods = modes["4d-occ"]["methods"]
+    averages = {mode: {m: r["average"] for m, r in p["methods"].items()} for mode, p in results["protocols"].items()}
+    methods = averages["4d-occ"]
     rows = [r for r in ROWS if r in methods] + [r for r in methods if r not in ROWS]
-    header = ["method", "NFCD (m^2)", "CD (m^2)", "AbsRel 4d-occ (%)", "L1 4d-occ (m)", "AbsRel evalkit (%)",
-              "L1 evalkit (m)"]
-    scale = {key: s for key, _, s in COLUMNS}
-    cells = (("4d-occ", "NFCD"), ("4d-occ", "CD"), ("4d-occ", "AbsRel"), ("4d-occ", "L1"), ("evalkit", "AbsRel"),
-             ("evalkit", "L1"))
-    lines = ["| " + " | ".join(header) + " |", "|---|" + "---:|" * (len(header) - 1)]
-    for r in rows:
-        values = [modes[mode]["methods"][r]["average"][key] * scale[key] for mode, key in cells]
-        lines.append(f"| {LABELS.get(r, r)} | " + " | ".join(f"{v:.3f}" for v in values) + " |")
-    return "\n".join(lines) + "\n"
+    return "\n".join(_averages_rows(averages, rows, LABELS)) + "\n"
 
 
 def pointcloud_differences(results: Dict) -> str:
@@ -171,14 +180,8 @@ def reason_findings(summary: Dict) -> str:
     """A reason test of ``uno reproduce`` (``reasons/<name>/summary.json``): the variant's averages beside the
     committed models', per comparison and protocol how many paired intervals of (method - variant) put the variant
     ahead, tied or behind, and recall at precision 0.7 against every world model."""
-    variant, scale = summary["variant"], {key: s for key, _, s in COLUMNS}
-    cells = (("4d-occ", "NFCD"), ("4d-occ", "CD"), ("4d-occ", "AbsRel"), ("4d-occ", "L1"), ("evalkit", "AbsRel"),
-             ("evalkit", "L1"))
-    lines = ["| method | NFCD (m^2) | CD (m^2) | AbsRel 4d-occ (%) | L1 4d-occ (m) | AbsRel evalkit (%) | "
-             "L1 evalkit (m) |", "|---|---:|---:|---:|---:|---:|---:|"]
-    for method in summary["averages"]["4d-occ"]:
-        values = [summary["averages"][mode][method][key] * scale[key] for mode, key in cells]
-        lines.append(f"| {method} | " + " | ".join(f"{v:.3f}" for v in values) + " |")
+    variant = summary["variant"]
+    lines = _averages_rows(summary["averages"], summary["averages"]["4d-occ"], {})
     lines += ["", f"The variant: {variant} ({summary['change']}).", "",
               "| comparison | protocol | variant better | tied | variant worse | the variant beats it |",
               "|---|---|---:|---:|---:|---|"]

@@ -83,7 +83,8 @@ STUDIES = {
                  minutes={"data": 2, "pretrain": 15, "renderers": 4, "pointcloud": 23, "recall": 1,
                           "reason-delta": 22, "reason-schedule": 33, "bev": 6, "report": 1}),
     "medium": Study("medium", "4docc_medium", "medium", "medium", recall_grid=EvalGrid(extent=80.0), curve_windows=2,
-                    # data and pretrain measured on one H100 (data 43 s, a world model 137-144 s); the rest estimates
+                    # data, pretrain: measured on one H100 (docs/results/synthetic_medium/
+                    # reproduce_h100_first_stages.json); the rest estimates
                     minutes={"data": 1, "pretrain": 3, "renderers": 5, "pointcloud": 8, "recall": 4,
                              "reason-delta": 8, "reason-schedule": 11, "bev": 6, "report": 1}),
 }
@@ -102,6 +103,11 @@ class Context:
     device: str
     deadline: Optional[float]
     record: Dict
+
+    @property
+    def minutes_left(self) -> Optional[float]:
+        """Minutes to the deadline (at least 1: a renderer's training needs some), or None without one."""
+        return None if self.deadline is None else max(1.0, (self.deadline - time.time()) / 60)
 
     @property
     def paused(self) -> bool:
@@ -293,22 +299,28 @@ def slim(checkpoint: Path, out: Path, base: Optional[Path] = None) -> None:
     (relative to ``out``'s folder) and sha256: ``uno.loading.models.load_bev_model`` reads the two together."""
     state = load_checkpoint(checkpoint)
     best = (state.get("validator") or {}).get("best_model")
-    model = {k: v.to(torch.bfloat16) if v.is_floating_point() else v
-             for k, v in (best if best is not None else state["model"]).items()}
+    model = best if best is not None else state["model"]
     if base is None:
         write_slim(out, model, state["step"], state["config"], bf16=True)
     else:
+        model = {k: v.to(torch.bfloat16) if v.is_floating_point() else v for k, v in model.items()}
         shared = frozen_base_weights(base)
         model = {k: v for k, v in model.items() if k not in shared or not torch.equal(v, shared[k].to(v.dtype))}
         save_checkpoint(out, {"model": model, "optimizer": {}, "scheduler": {}, "step": state["step"], "sampler": {},
                               "rng": {}, "config": state["config"],
                               "base": {"file": os.path.relpath(base, out.parent), "sha256": sha256(base)}})
-    deflated = out.with_name(out.name + ".deflating")
-    with zipfile.ZipFile(out) as source, zipfile.ZipFile(deflated, "w", zipfile.ZIP_DEFLATED, compresslevel=9) as z:
+    _deflate(out)
+
+
+def _deflate(path: Path) -> None:
+    """Rewrites the zip ``path`` (a ``torch.save`` file, its entries stored) with its entries deflated, which
+    ``torch.load`` reads as before (bf16 weights shrink by about a quarter)."""
+    deflated = path.with_name(path.name + ".deflating")
+    with zipfile.ZipFile(path) as source, zipfile.ZipFile(deflated, "w", zipfile.ZIP_DEFLATED, compresslevel=9) as z:
         for info in source.infolist():
             z.writestr(zipfile.ZipInfo(info.filename, info.date_time), source.read(info.filename),
                        compress_type=zipfile.ZIP_DEFLATED)
-    deflated.replace(out)
+    deflated.replace(path)
 
 
 def stage_pretrain(ctx: Context, method: str) -> None:
@@ -366,7 +378,7 @@ def _benchmark(ctx: Context, only: Optional[str]) -> Dict:
     return run_benchmark(uno_weights, work, renderer=ctx.study.renderer,
                          renderer_steps=ctx.study.renderer_steps,
                          windows=ctx.study.windows, baseline_checkpoints=baselines, only=only,
-                         renderer_minutes=None if ctx.deadline is None else max(1.0, (ctx.deadline - time.time()) / 60))
+                         renderer_minutes=ctx.minutes_left)
 
 
 def stage_renderers(ctx: Context) -> None:
@@ -418,9 +430,10 @@ PAPER_DELTA_PER_VOXEL = 0.1 / 0.15625
 
 
 def _delta_variant(cfg) -> tuple:
-    delta = round(PAPER_DELTA_PER_VOXEL * model_config(cfg.model).voxel_size, 3)
+    voxel = model_config(cfg.model).voxel_size
+    delta = round(PAPER_DELTA_PER_VOXEL * voxel, 3)
     return ([f"loss.delta={delta}"], f"loss.delta={delta} (paper delta/voxel {PAPER_DELTA_PER_VOXEL:.2f} x voxel "
-                                     f"{model_config(cfg.model).voxel_size:g} m), everything else as UnO's")
+                                     f"{voxel:g} m), everything else as UnO's")
 
 
 def _schedule_variant(cfg) -> tuple:
@@ -455,17 +468,15 @@ def stage_reason(ctx: Context, name: str) -> None:
         return
     if (ctx.work / "pointcloud" / "oracle").exists() and not (work / "pointcloud" / "oracle").exists():
         shutil.copytree(ctx.work / "pointcloud" / "oracle", work / "pointcloud" / "oracle")  # the same split's floor
-    variant = run_benchmark(weights, work / "pointcloud", renderer=ctx.study.renderer,
-                            renderer_steps=ctx.study.renderer_steps, windows=ctx.study.windows,
-                            renderer_minutes=None if ctx.deadline is None else max(1.0, (ctx.deadline - time.time())
-                                                                                    / 60))
+    run_benchmark(weights, work / "pointcloud", renderer=ctx.study.renderer, renderer_steps=ctx.study.renderer_steps,
+                  windows=ctx.study.windows, renderer_minutes=ctx.minutes_left)
     scored = json.loads((work / "pointcloud" / "results.json").read_text())
     if scored["windows"] != committed["windows"]:
         raise RuntimeError(f"the variant was scored on windows {scored['windows']}, the committed tables on "
                            f"{committed['windows']}: the split differs")
     rows = {mode: {label: scored["protocols"][mode]["methods"]["UnO"],
                    **{m: committed["protocols"][mode]["methods"][m] for m in
-                      ("UnO", "Free-Space-Rendering", "Depth-Rendering")}} for mode in variant}
+                      ("UnO", "Free-Space-Rendering", "Depth-Rendering")}} for mode in scored["protocols"]}
     recall = run_recall({label: str(weights), **{model: str(weights_path(ctx, key))
                                                  for key, model in WORLD_MODELS.items()}},
                         work / "recall", RecallConfig(grid=ctx.study.recall_grid), windows=ctx.study.windows,
