@@ -3,9 +3,10 @@
 Checks first (returns on the oracle's surfaces), then times on one core: the world's construction,
 the 60 sweeps of 6 s of log, one training window (5 history + 30 future sweeps, into the ego frame
 at t') and the oracle on 1M queries. CPU time is reported beside wall time because the shared
-machines are loaded.
+machines are loaded. ``--logs N --preset P`` also times the construction of the N worlds of a training set
+of preset P (what every run that builds that dataset pays first, before any sweep is read from the cache).
 
-    python bench/bench_synthetic.py [--seed 0]
+    python bench/bench_synthetic.py [--seed 0] [--logs 96 --preset cpu]
 """
 
 import argparse
@@ -46,6 +47,8 @@ def check(seed: int) -> float:
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--logs", type=int, default=0, help="also time building this many worlds of --preset")
+    p.add_argument("--preset", default="cpu", help="synthetic preset of the --logs worlds")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
     inside = check(a.seed)
@@ -69,6 +72,10 @@ def main(argv=None) -> None:
             ("one window: 35 sweeps -> ego frame", w_win, c_win,
              f"{len(window['points'])} history points, {len(window['rays_time'])} rays"),
             ("oracle, 1M queries", w_occ, c_occ, "")]
+    if a.logs:
+        preset = SyntheticConfig.preset(a.preset)
+        _, w_set, c_set = timed(lambda: [SyntheticWorld(a.seed + i, preset) for i in range(a.logs)])
+        rows.append((f"{a.logs} worlds of preset {a.preset}", w_set, c_set, "a training set's construction"))
     print(f"{'step':<38}{'wall s':>8}{'cpu s':>8}  note")
     for name, w, c, note in rows:
         print(f"{name:<38}{w:>8.2f}{c:>8.2f}  {note}")

@@ -4,6 +4,7 @@ the CPU utilisation of the training phase (CPU), each beside a plain-PyTorch anc
 
     python bench/train_throughput.py --out runs/throughput [--steps 200] [--workers 14]
     python bench/train_throughput.py --device cpu --out runs/throughput_cpu [--threads 1 2] [--workers 0 1]
+    python bench/train_throughput.py --device cpu --presets cpu --processes 2 --threads 1 --extra data.batch_size=1
 
 Each run is a subprocess `uno train ... run.profile_steps=[a, b]` (no profiled window on the CPU, where the
 profiler's overhead would enter the step time); steps/s is read from the run's TensorBoard
@@ -13,9 +14,11 @@ fraction from its profile.json. On the CPU each run gets `OMP_NUM_THREADS` = its
 trainer and its loader workers, from /proc) to give the utilisation over the log windows timed:
 CPU seconds / (wall seconds x usable cores). The anchor (6 convolutions 3x3 of 32 channels, forward, backward
 and AdamW on a 2 x 32 x 160 x 160 map, the median of its steps) is timed just before and just after each
-run on as many threads, and the run's step time is also given in anchors (their mean): the ratio is what
-carries across machines and loads. `--python` runs another checkout's `uno` package (e.g. an older commit in
-a git worktree) against this checkout's compiled ops. Prints a Markdown table with the device named.
+run on as many threads (all processes' threads with ``--processes``), and the run's step time is also given in
+anchors (their mean): the ratio is what carries across machines and loads. ``--processes N`` (CPU) runs each
+configuration as ``torchrun --standalone --nproc_per_node N`` (data parallel over gloo, ``--threads`` per process,
+``data.batch_size`` windows per process per step). `--python` runs another checkout's `uno` package (e.g. an
+older commit in a git worktree) against this checkout's compiled ops. Prints a Markdown table with the device named.
 """
 
 import argparse
@@ -113,7 +116,7 @@ class CpuSampler:
         return (c1 - c0) / ((t1 - t0) * cores)
 
 
-def run(name, config, steps, out, overrides, log_every, device="cuda", threads=None, python=None):
+def run(name, config, steps, out, overrides, log_every, device="cuda", threads=None, python=None, processes=1):
     run_dir = out / name
     profile = device != "cpu"
     args = [f"optim.total_steps={steps}", f"optim.warmup_steps={steps // 10}", f"run.log_every={log_every}",
@@ -125,6 +128,9 @@ def run(name, config, steps, out, overrides, log_every, device="cuda", threads=N
         args = [sys.executable, "-c", OTHER_CHECKOUT, str(Path(python).resolve()), *args]
     else:
         args = [str(Path(sys.executable).with_name("uno")), *args]
+    if processes > 1:
+        args = [str(Path(sys.executable).with_name("torchrun")), "--standalone", f"--nproc_per_node={processes}",
+                "--no-python", *args]
     env = dict(os.environ)
     if threads:
         env["OMP_NUM_THREADS"] = str(threads)
@@ -167,6 +173,7 @@ def main():
                    help="data.num_workers values to run (default: 14 on CUDA, the config's on the CPU)")
     p.add_argument("--threads", type=int, nargs="+", default=None,
                    help="CPU threads per run (CPU only; default: every usable core)")
+    p.add_argument("--processes", type=int, default=1, help="CPU: torchrun processes per run (data parallel)")
     p.add_argument("--modes", nargs="+", default=["eager", "compiled"])
     p.add_argument("--presets", nargs="+", default=None, help="default: paper and small on CUDA, small on the CPU")
     p.add_argument("--python", default=None, help="another checkout's python/ folder to run `uno train` from")
@@ -190,11 +197,13 @@ def main():
                     overrides = [f"run.compile={mode}", *([f"data.num_workers={w}"] if w is not None else []),
                                  *(["run.device=cpu"] if cpu else []), *a.extra]
                     name = "-".join(str(x) for x in (a.tag, preset, mode, f"w{w}" if w is not None else "",
-                                                     f"t{t}" if t else "") if x)
-                    before = anchor_step_ms(t) if cpu else None
-                    row = run(name, preset, steps, out, overrides, log_every, a.device, t, a.python)
+                                                     f"t{t}" if t else "",
+                                                     f"p{a.processes}" if a.processes > 1 else "") if x)
+                    before = anchor_step_ms(t * a.processes) if cpu else None
+                    row = run(name, preset, steps, out, overrides, log_every, a.device, t, a.python, a.processes)
                     if cpu and "error" not in row:
-                        row["anchor_ms"] = (before + anchor_step_ms(t)) / 2
+                        row["processes"] = a.processes
+                        row["anchor_ms"] = (before + anchor_step_ms(t * a.processes)) / 2
                         row["anchors"] = row["step_ms"] / row["anchor_ms"]
                     rows.append(row)
                     print(json.dumps(row), flush=True)
