@@ -9,8 +9,7 @@ import torch
 
 from uno.data import SyntheticConfig, SyntheticDataset, SyntheticWorld, pseudo_labels
 from uno.data.stats import scene_statistics
-from uno.data.synthetic.agents import (EGO_SIZE, MOVING_SPEED, Path, Trajectories, _Agent, _ever_overlaps,
-                                       footprints_overlap)
+from uno.data.synthetic.agents import EGO_SIZE, MOVING_SPEED, footprints_overlap
 from uno.data.synthetic.cache import world_key
 from uno.data.synthetic.config import LidarConfig
 from uno.data.synthetic.lidar import GROUND
@@ -115,29 +114,6 @@ def test_analytic_hits_match_ray_marching(kind, gen):
     assert (np.isfinite(d) != hit).sum() <= 1  # a grazing ray may slip between 2 mm steps
     both = hit & np.isfinite(d)
     np.testing.assert_allclose(d[both], marched[both], atol=2.5e-3)
-
-
-def test_ego_clearance_matches_the_exact_test_per_agent(gen):
-    # _ever_overlaps skips agents whose bounding circle never reaches the ego's; it must flag exactly the agents
-    # that the separating-axis test flags at some sample, tangent and far agents included.
-    rng = np.random.default_rng(gen.initial_seed())
-    t = 40
-    ego = _Agent(0, EGO_SIZE, Path(np.array([[0.0, 0.0], [30.0, 5.0]])), np.linspace(0, 25, t), is_ego=True)
-    ex, ey, _ = ego.path.sample(ego.s)
-    n, margin = 400, 0.5
-    sizes = np.column_stack([rng.uniform(0.5, 13, n), rng.uniform(0.5, 2.6, n)])
-    # Agents drifting past the ego at distances around contact (a few exactly at the circle bound).
-    offset = rng.uniform(-12, 12, (n, 1)) + rng.normal(0, 0.3, (n, t)).cumsum(1)
-    x, y = ex + offset * 0.16, ey - offset * 0.98
-    yaw = rng.uniform(-3, 3, (n, 1)) + np.zeros((n, t))
-    reach = np.hypot(*sizes.T) / 2 + np.hypot(EGO_SIZE[0] / 2 + margin, EGO_SIZE[1] / 2 + margin)
-    x[:5], y[:5] = ex + reach[:5, None], ey  # centres exactly on the bound
-    got = _ever_overlaps(Trajectories(0.1, x, y, yaw), sizes, ego, margin)
-    want = np.array([footprints_overlap((x[i], y[i], yaw[i], sizes[i, 0], sizes[i, 1]),
-                                        (ex, ey, ego.path.sample(ego.s)[2], EGO_SIZE[0], EGO_SIZE[1]), margin).any()
-                     for i in range(n)])
-    assert 0.2 < want.mean() < 0.8
-    np.testing.assert_array_equal(got, want)
 
 
 def test_footprints_overlap_matches_point_sampling(gen):

@@ -24,15 +24,12 @@ EGO_SIZE = (4.8, 1.9, 1.6)  # length, width, height of the ego car, metres
 EGO_CLEARANCE_M = 0.5  # no agent comes closer than this to the ego's footprint
 
 
-SIZE_RANGES = {cls: (np.array(lo), np.array(hi)) for cls, (lo, hi) in {
-    CAR: ((4.0, 1.75, 1.4), (5.0, 2.0, 1.75)), TRUCK: ((6.0, 2.3, 2.8), (9.5, 2.55, 3.8)),
-    BUS: ((10.5, 2.5, 3.0), (13.0, 2.6, 3.4)), PEDESTRIAN: ((0.5, 0.5, 1.5), (0.8, 0.7, 1.95)),
-    CYCLIST: ((1.6, 0.55, 1.6), (1.9, 0.7, 1.9))}.items()}  # (length, width, height) low and high, metres
-
-
 def sample_size(cls: int, rng: np.random.Generator) -> Tuple[float, float, float]:
     """(length, width, height) in metres of a random agent of class ``cls``."""
-    return tuple(rng.uniform(*SIZE_RANGES[cls]))
+    lo, hi = {CAR: ((4.0, 1.75, 1.4), (5.0, 2.0, 1.75)), TRUCK: ((6.0, 2.3, 2.8), (9.5, 2.55, 3.8)),
+              BUS: ((10.5, 2.5, 3.0), (13.0, 2.6, 3.4)), PEDESTRIAN: ((0.5, 0.5, 1.5), (0.8, 0.7, 1.95)),
+              CYCLIST: ((1.6, 0.55, 1.6), (1.9, 0.7, 1.9))}[cls]
+    return tuple(rng.uniform(lo, hi))
 
 
 def agent_parts(cls: int, size, owner: int) -> List[tuple]:
@@ -116,7 +113,8 @@ class Path:
 def lane_path(road: Road, direction: int, lateral) -> Path:
     """Path along ``road`` in ``direction`` (+1 increasing s) at lateral offset ``lateral`` (left of
     the travel direction positive; scalar or one value per centreline sample)."""
-    pts = road.offset_line(np.asarray(lateral, np.float64) * direction)
+    lat = np.broadcast_to(np.asarray(lateral, np.float64), road.s.shape)
+    pts = road.at(road.s, lat * direction)
     return Path(pts if direction > 0 else pts[::-1])
 
 
@@ -246,16 +244,11 @@ def make_agents(roads: List[Road], cfg: WorldConfig, rng: np.random.Generator):
     ego = [a for a in agents if a.is_ego]
     # Lane changers, turners and crossing pedestrians follow no one: drop those that would drive
     # through the ego, whose LiDAR would then sit inside them and see almost nothing.
-    candidates = [a for a in agents if not a.is_ego]
-    poses = _trajectories(candidates, cfg.trajectory_dt_s)
-    keep = ~_ever_overlaps(poses, np.array([a.size[:2] for a in candidates]).reshape(-1, 2), ego[0],
-                           EGO_CLEARANCE_M)
-    others = [a for a, k in zip(candidates, keep) if k]
+    others = [a for a in agents if not a.is_ego and not _ever_overlaps(a, ego[0], EGO_CLEARANCE_M)]
     parts = Primitives.from_rows([row for i, a in enumerate(others)
                                   for row in agent_parts(a.cls, a.size, i)])
-    kept = Trajectories(poses.dt, poses.x[keep], poses.y[keep], poses.yaw[keep])
     return (np.array([a.cls for a in others], np.int64), np.array([a.size for a in others]), parts,
-            kept, _trajectories(ego, cfg.trajectory_dt_s))
+            _trajectories(others, cfg.trajectory_dt_s), _trajectories(ego, cfg.trajectory_dt_s))
 
 
 def footprints_overlap(a, b, margin: float = 0.0) -> np.ndarray:
@@ -277,19 +270,10 @@ def footprints_overlap(a, b, margin: float = 0.0) -> np.ndarray:
     return ~separated
 
 
-def _ever_overlaps(poses: Trajectories, sizes: np.ndarray, ego: _Agent, margin: float) -> np.ndarray:
-    """bool [A]: does each agent's footprint (poses [A, T], sizes [A, 2] length and width, metres) come within
-    ``margin`` of the ego's at any trajectory sample? Agents whose bounding circle never reaches the ego's
-    (grown by ``margin``) cannot overlap it; the others get the exact test."""
-    ex, ey, eyaw = ego.path.sample(ego.s)
-    el, ew = ego.size[0], ego.size[1]
-    reach = np.hypot(sizes[:, 0], sizes[:, 1]) / 2 + np.hypot(el / 2 + margin, ew / 2 + margin)
-    near = (np.hypot(poses.x - ex, poses.y - ey) <= 1.001 * reach[:, None] + 1e-6).any(axis=1)
-    clash = np.zeros(len(sizes), bool)
-    if near.any():
-        mine = (poses.x[near], poses.y[near], poses.yaw[near], sizes[near, :1], sizes[near, 1:])
-        clash[near] = footprints_overlap(mine, (ex, ey, eyaw, el, ew), margin).any(axis=1)
-    return clash
+def _ever_overlaps(agent: _Agent, ego: _Agent, margin: float) -> bool:
+    """Does ``agent``'s footprint come within ``margin`` of the ego's at any trajectory sample?"""
+    pose = lambda a: (*a.path.sample(a.s), a.size[0], a.size[1])  # noqa: E731
+    return bool(footprints_overlap(pose(agent), pose(ego), margin).any())
 
 
 def _turn(roads: List[Road], path: Path, s0: float, direction: int, rng) -> Path:

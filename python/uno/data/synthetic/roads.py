@@ -6,11 +6,9 @@ direction of increasing s has lateral offset -(i + 0.5) * lane_width (left of th
 """
 
 from dataclasses import dataclass
-from functools import cached_property
 from typing import List
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from uno.data.synthetic.config import WorldConfig
 
@@ -30,11 +28,6 @@ class Road:
         self.s = np.concatenate([[0.0], np.cumsum(np.hypot(d[:, 0], d[:, 1]))])
         h = np.arctan2(d[:, 1], d[:, 0])
         self.heading = np.unwrap(np.concatenate([h, h[-1:]]))
-
-    @cached_property
-    def tree(self) -> cKDTree:
-        """k-d tree of the centreline samples (built once: every scenery and agent placement queries it)."""
-        return cKDTree(self.points)
 
     @property
     def length(self) -> float:
@@ -64,17 +57,6 @@ class Road:
         lateral = np.asarray(lateral, np.float64)
         return xy + lateral[..., None] * np.stack([-np.sin(h), np.cos(h)], -1)
 
-    @cached_property
-    def _sample_frame(self):
-        """Positions [n, 2] and left normals [n, 2] at the centreline's own samples (what offset_line reads)."""
-        xy, h = self.frame(self.s)
-        return xy, np.stack([-np.sin(h), np.cos(h)], -1)
-
-    def offset_line(self, lateral) -> np.ndarray:
-        """``at(s, lateral)`` at the centreline's samples s (lateral scalar or [n]): [n, 2], frames computed once."""
-        xy, normal = self._sample_frame
-        return xy + np.broadcast_to(np.asarray(lateral, np.float64), self.s.shape)[..., None] * normal
-
     def lane_offset(self, lane: int) -> float:
         """Lateral offset of lane ``lane`` (0 = inner) for travel along increasing s."""
         return -(lane + 0.5) * self.cfg.lane_width_m
@@ -101,9 +83,11 @@ def make_roads(cfg: WorldConfig, rng: np.random.Generator) -> List[Road]:
 
 def distance_to_roads(roads: List[Road], xy: np.ndarray) -> np.ndarray:
     """Distance [N, R] from points [N, 2] to each road's centreline (to its nearest sample)."""
+    from scipy.spatial import cKDTree
+
     out = np.empty((len(xy), len(roads)))
     for j, r in enumerate(roads):
-        out[:, j] = r.tree.query(xy)[0]
+        out[:, j] = cKDTree(r.points).query(xy)[0]
     return out
 
 
